@@ -1,0 +1,1 @@
+"""DynoSLAM backend package: see README; its core and node arrive with their issues."""

@@ -1,0 +1,3 @@
+# Position history of one agent on a uniform time grid, oldest first.
+uint32 id
+geometry_msgs/Point[] positions

@@ -1,0 +1,1 @@
+"""DynoSLAM predictor package: see README; its core and node arrive with their issues."""

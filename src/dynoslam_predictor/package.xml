@@ -1,0 +1,21 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>dynoslam_predictor</name>
+  <version>0.1.0</version>
+  <description>Pedestrian motion prediction (CVM, MLP, GAT, stochastic GAT) and the Predict service.</description>
+  <maintainer email="maintainers@dynoslam.org">DynoSLAM maintainers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>dynoslam_msgs</exec_depend>
+  <exec_depend>dynoslam_tools</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-torch</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,1 @@
+"""DynoSLAM tools: the `dynoslam` command line, launcher, MCAP recorder and replayer, node utilities."""
