@@ -1,0 +1,97 @@
+"""Seeded episode generator (evaluation-protocol.md, "Scenario"), with the reference's bugs fixed."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+STREAM_SCENARIO, STREAM_WAYPOINTS, STREAM_SENSORS = 0, 1, 2
+"""Each random stream of an episode is seeded by ``[seed, stream]`` (waypoints: ``[seed, 1, pedestrian]``)."""
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """Distributions of the episode generator."""
+
+    min_pedestrians: int = 1
+    max_pedestrians: int = 15
+    spawn_half_size: float = 3.0  # pedestrians start uniformly in [-h, h]^2
+    min_spacing: float = 0.8  # between any two starting agents, robot included
+    world_half_size: float = 5.0  # waypoints in [-h, h]^2
+    desired_speed: tuple[float, float] = (0.8, 1.5)
+    relaxation_time: tuple[float, float] = (0.2, 0.6)  # drawn once per episode, shared by all
+    pedestrian_mass: float = 70.0
+    pedestrian_radius: float = 0.3
+    robot_radius: float = 0.35
+    robot_start_x: tuple[float, float] = (-4.0, -2.0)
+    robot_start_y: tuple[float, float] = (-4.0, 4.0)
+    goal_x: tuple[float, float] = (2.0, 4.0)
+    goal_y: tuple[float, float] = (-4.0, 4.0)
+    max_spawn_trials: int = 10_000
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Initial conditions of one episode."""
+
+    seed: int
+    positions: np.ndarray  # (N, 2)
+    headings: np.ndarray  # (N,)
+    desired_speeds: np.ndarray  # (N,)
+    masses: np.ndarray  # (N,)
+    radii: np.ndarray  # (N,)
+    relaxation_time: float
+    robot_start: tuple[float, float, float]  # x, y, heading
+    robot_goal: tuple[float, float]
+    robot_radius: float
+    world_half_size: float
+
+    @property
+    def num_pedestrians(self) -> int:
+        """Number of pedestrians."""
+        return len(self.positions)
+
+
+def _spread_points(
+    rng: np.random.Generator, count: int, half_size: float, min_spacing: float, occupied: np.ndarray, trials: int
+) -> np.ndarray:
+    """Uniform points in a square, at least ``min_spacing`` from each other and from ``occupied``."""
+    points = list(occupied)
+    for _ in range(trials):
+        if len(points) == len(occupied) + count:
+            return np.array(points[len(occupied) :]).reshape(-1, 2)
+        candidate = rng.uniform(-half_size, half_size, size=2)
+        if all(np.hypot(*(candidate - p)) >= min_spacing for p in points):
+            points.append(candidate)
+    raise RuntimeError(f'could not place {count} agents {min_spacing} m apart in {trials} trials')
+
+
+def generate_scenario(
+    seed: int, config: ScenarioConfig = ScenarioConfig(), num_pedestrians: int | None = None
+) -> Scenario:
+    """Draw one episode; ``num_pedestrians`` overrides the uniform count in [min, max]."""
+    rng = np.random.default_rng([seed, STREAM_SCENARIO])
+    count = (
+        num_pedestrians
+        if num_pedestrians is not None
+        else int(rng.integers(config.min_pedestrians, config.max_pedestrians + 1))
+    )
+    start = (float(rng.uniform(*config.robot_start_x)), float(rng.uniform(*config.robot_start_y)), 0.0)
+    goal = (float(rng.uniform(*config.goal_x)), float(rng.uniform(*config.goal_y)))
+    positions = _spread_points(
+        rng, count, config.spawn_half_size, config.min_spacing, np.array([start[:2]]), config.max_spawn_trials
+    )
+    return Scenario(
+        seed=seed,
+        positions=positions,
+        headings=rng.uniform(-np.pi, np.pi, count),
+        desired_speeds=rng.uniform(*config.desired_speed, count),
+        masses=np.full(count, config.pedestrian_mass),
+        radii=np.full(count, config.pedestrian_radius),
+        relaxation_time=float(rng.uniform(*config.relaxation_time)),
+        robot_start=start,
+        robot_goal=goal,
+        robot_radius=config.robot_radius,
+        world_half_size=config.world_half_size,
+    )
