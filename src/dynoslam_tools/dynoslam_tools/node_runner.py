@@ -1,0 +1,56 @@
+"""The one way every DynoSLAM node process starts, spins and stops."""
+
+from __future__ import annotations
+
+import signal
+from typing import Any, Callable, Sequence
+
+import rclpy
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.task import Future
+
+from dynoslam_tools.ros_env import confine_to_localhost
+
+
+class EpisodeNode(Node):
+    """A node that may end its process by completing :attr:`finished` (for example at episode end)."""
+
+    def __init__(self, name: str, **node_options: Any) -> None:
+        super().__init__(name, **node_options)
+        self.finished = Future()
+
+
+def run_node(make_node: Callable[[], Node], args: Sequence[str] | None = None) -> int:
+    """Init rclpy on loopback discovery, spin the node until it finishes or a signal arrives, clean up.
+
+    rclpy's signal handler shuts the context down on SIGINT and SIGTERM, and spin then raises
+    ``ExternalShutdownException`` between callbacks. The Python-level SIGINT handler (which rclpy chains
+    to) is replaced by a no-op first, so that no ``KeyboardInterrupt`` can land in the middle of a
+    callback (half a message written to a bag). Either signal ends the node normally (exit code 0) after
+    its ``destroy_node`` has run; a finished episode node exits with the integer its
+    :attr:`EpisodeNode.finished` future holds.
+    """
+    confine_to_localhost()
+    signal.signal(signal.SIGINT, lambda *_: None)
+    rclpy.init(args=args)
+    node = None
+    finished = Future()
+    try:
+        node = make_node()
+        if isinstance(node, EpisodeNode):
+            finished = node.finished
+        rclpy.spin_until_future_complete(node, finished)
+    except (KeyboardInterrupt, ExternalShutdownException):  # KeyboardInterrupt: before rclpy.init
+        pass
+    except RCLError:
+        # SIGTERM can shut the context down while the executor builds its wait set (rclpy 7.1 raises
+        # RCLError instead of ExternalShutdownException then): a normal stop if the context is gone.
+        if rclpy.ok():
+            raise
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return finished.result() if finished.done() else 0

@@ -1,0 +1,74 @@
+"""``bag_recorder`` node: records topics into a rosbag2 directory with MCAP storage.
+
+Topics are discovered as they appear and subscribed with QoS that matches their publishers. Messages
+are stored as received (raw CDR, receive time as log time). The bag is closed on shutdown, so that
+SIGINT/SIGTERM keep every message received up to then; the bag is ``ros2 bag``/Foxglove/rosbags-readable.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from functools import partial
+from pathlib import Path
+from typing import Sequence
+
+from rclpy.node import Node
+from rosbags.interfaces import Connection
+from rosbags.rosbag2 import StoragePlugin, Writer
+
+from dynoslam_tools.bag import EXCLUDED_TOPICS, message_class, subscription_qos, to_rosbags_qos, typestore_with
+
+BAG_VERSION = 9  # rosbag2 metadata version of Jazzy
+
+
+class BagRecorder(Node):
+    """Subscribes raw to the wanted topics and appends each message to the bag."""
+
+    def __init__(self, output: Path, topics: Sequence[str] = (), discovery_period: float = 0.2) -> None:
+        super().__init__('bag_recorder', enable_rosout=False)  # it logs after shutdown too
+        self.output = output
+        self.wanted = {t if t.startswith('/') else f'/{t}' for t in topics}
+        self.writer = Writer(output, version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
+        self.writer.open()
+        self.connections: dict[str, Connection] = {}
+        self.counts: Counter[str] = Counter()
+        self.create_timer(discovery_period, self.discover)
+        self.get_logger().info(f'recording {sorted(self.wanted) or "all topics"} into {output}')
+
+    def discover(self) -> None:
+        """Subscribe to every new wanted topic that has publishers."""
+        for topic, types in self.get_topic_names_and_types():
+            if topic in self.connections or topic in EXCLUDED_TOPICS or (self.wanted and topic not in self.wanted):
+                continue
+            if len(types) != 1:
+                self.get_logger().warning(f'not recording {topic}: several types {types}', once=True)
+                continue
+            publishers = self.get_publishers_info_by_topic(topic)
+            if not publishers:
+                continue
+            offered = [info.qos_profile for info in publishers]
+            msgtype = types[0]
+            self.connections[topic] = self.writer.add_connection(
+                topic,
+                msgtype,
+                typestore=typestore_with([msgtype]),
+                offered_qos_profiles=[to_rosbags_qos(p) for p in offered],
+            )
+            self.create_subscription(
+                message_class(msgtype), topic, partial(self.on_message, topic), subscription_qos(offered), raw=True
+            )
+            self.counts[topic] = 0
+            self.get_logger().info(f'recording {topic} ({msgtype})')
+
+    def on_message(self, topic: str, data: bytes) -> None:
+        """Store one message with its receive time."""
+        self.writer.write(self.connections[topic], self.get_clock().now().nanoseconds, data)
+        self.counts[topic] += 1
+        if self.counts[topic] == 1:
+            self.get_logger().info(f'first message on {topic}')
+
+    def destroy_node(self) -> None:
+        """Finish the bag (MCAP summary and metadata.yaml) before the node goes."""
+        self.writer.close()
+        self.get_logger().info(f'closed {self.output}: {sum(self.counts.values())} messages')
+        super().destroy_node()

@@ -1,0 +1,111 @@
+"""Recording and replay: rosbag2/MCAP bags that lose nothing on signals and replay with their content."""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+import pytest
+from cli_process import CliProcess
+from conftest import REPO
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message
+from rosbags.highlevel import AnyReader
+from rosgraph_msgs.msg import Clock
+from std_msgs.msg import Int64
+
+from dynoslam_tools.bag import message_class
+from dynoslam_tools.ros_time import from_stamp
+
+SAMPLE_BAG = REPO / 'bags' / 'sample'
+RELIABLE = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def bag_messages(path: Path) -> dict[str, list]:
+    """Topic -> decoded messages, in log-time order (decoded with rclpy, not compared as raw bytes)."""
+    with AnyReader([path]) as reader:
+        result: dict[str, list] = {c.topic: [] for c in reader.connections}
+        for connection, _, data in reader.messages():
+            result[connection.topic].append(deserialize_message(bytes(data), message_class(connection.msgtype)))
+    return result
+
+
+@pytest.mark.parametrize('stop_signal', [signal.SIGINT, signal.SIGTERM])
+def test_recorder_keeps_every_message_it_received_when_stopped(
+    ros_context, ros_env, tmp_path, spin_until, stop_signal
+) -> None:
+    node = Node('sequence_publisher', context=ros_context)
+    publisher = node.create_publisher(Int64, 'sequence', RELIABLE)
+    bag = tmp_path / 'bag'
+    recorder = CliProcess(['record', '-o', str(bag), '--topics', 'sequence', '--json'], ros_env)
+    assert spin_until([node], lambda: publisher.get_subscription_count() > 0, 30.0), recorder.output()
+
+    publisher.publish(Int64(data=0))
+    assert recorder.wait_for('first message on /sequence'), recorder.output()
+    for value in range(1, 2000):
+        publisher.publish(Int64(data=value))
+        if value == 1000:
+            recorder.process.send_signal(stop_signal)  # mid-stream
+    assert recorder.finish() == 0, recorder.output()
+
+    reported = recorder.json_result()
+    values = [m.data for m in bag_messages(bag)['/sequence']]
+    assert reported['messages'] == {'/sequence': len(values)}
+    assert values == list(range(len(values)))  # in order, from the first, no gap
+    assert (bag / 'metadata.yaml').is_file()
+
+
+class Listener(Node):
+    """Subscribes to every topic of the sample bag."""
+
+    def __init__(self, context: object, topics: dict[str, type]) -> None:
+        super().__init__('listener', context=context)
+        self.received: dict[str, list] = {topic: [] for topic in topics}
+        for topic, kind in topics.items():
+            self.create_subscription(kind, topic, self.received[topic].append, RELIABLE)
+
+
+def sample_topics() -> dict[str, type]:
+    with AnyReader([SAMPLE_BAG]) as reader:
+        return {c.topic: message_class(c.msgtype) for c in reader.connections}
+
+
+def test_sample_bag_is_small_and_complete() -> None:
+    size = sum(f.stat().st_size for f in SAMPLE_BAG.iterdir())
+    assert size < 3 * 1024 * 1024
+    recorded = bag_messages(SAMPLE_BAG)
+    assert set(recorded) == {'/clock', '/odom', '/detections', '/ground_truth', '/sim/markers'}
+    stamps = [from_stamp(m.header.stamp) for m in recorded['/ground_truth']]
+    assert stamps == [k * 100_000_000 for k in range(len(stamps))]  # exact 0.1 s grid from t = 0
+    assert len(recorded['/odom']) == len(stamps) - 1 >= 40
+
+
+def test_replay_republishes_the_sample_bag(ros_context, ros_env, spin_until) -> None:
+    recorded = bag_messages(SAMPLE_BAG)
+    listener = Listener(ros_context, sample_topics())
+    player = CliProcess(['replay', str(SAMPLE_BAG), '--rate', '5', '--wait-for-subscribers', '1', '--json'], ros_env)
+    complete = lambda: all(len(listener.received[t]) == len(recorded[t]) for t in recorded)  # noqa: E731
+    assert spin_until([listener], lambda: complete() and player.process.poll() is not None, 60.0), player.output()
+    assert player.finish() == 0
+    assert player.json_result()['published'] == sum(len(m) for m in recorded.values())
+
+    for topic in ('/ground_truth', '/odom', '/detections'):
+        assert listener.received[topic] == recorded[topic], topic  # decoded messages compare by value
+    assert [from_stamp(m.clock) for m in listener.received['/clock']] == [
+        from_stamp(m.clock) for m in recorded['/clock']
+    ]
+
+
+def test_replay_loop_jumps_back_in_time_and_stops_on_sigint(ros_context, ros_env, spin_until) -> None:
+    listener = Listener(ros_context, {'/clock': Clock})
+    player = CliProcess(
+        ['replay', str(SAMPLE_BAG), '--rate', '20', '--loop', '--topics', 'clock', '--wait-for-subscribers', '1'],
+        ros_env,
+    )
+    times = lambda: [from_stamp(m.clock) for m in listener.received['/clock']]  # noqa: E731
+    jumped_back = lambda: any(b < a for a, b in zip(times(), times()[1:], strict=False))  # noqa: E731
+    assert spin_until([listener], jumped_back, 60.0), player.output()
+    player.process.send_signal(signal.SIGINT)
+    assert player.finish() == 0, player.output()
+    assert 'loops: ' in player.output() and 'loops: 0' not in player.output()
