@@ -1,0 +1,183 @@
+"""ROS 2 node ``hsfm_sim``: runs one simulated episode and publishes clock, sensing and ground truth."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+from geometry_msgs.msg import Twist
+from nav_msgs.msg import Odometry as OdometryMsg
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from visualization_msgs.msg import MarkerArray
+
+from dynoslam_msgs.msg import AgentStateArray, RangeBearingArray
+from dynoslam_sim import messages
+from dynoslam_sim.controller import GoToGoalController
+from dynoslam_sim.hsfm import HSFMParams
+from dynoslam_sim.scenario import generate_scenario
+from dynoslam_sim.sensors import Odometry, SensorConfig
+from dynoslam_sim.simulation import Simulation, SimulationConfig, Status
+from dynoslam_tools.node_runner import EpisodeNode, run_node
+from dynoslam_tools.parameters import declare_defaults
+
+SENSOR_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+COMMAND_QOS = SENSOR_QOS
+WAITED_TOPICS = ('clock', 'odom', 'detections', 'ground_truth', 'sim/markers')
+
+
+def simulation_config(p: dict[str, Any]) -> SimulationConfig:
+    """The core's configuration from the node's parameters."""
+    return SimulationConfig(
+        physics_dt=p['physics_dt'],
+        steps_per_tick=p['steps_per_tick'],
+        max_duration=p['max_duration'],
+        goal_radius=p['goal_radius'],
+        robot_visible=p['robot_visible'],
+        hsfm=HSFMParams(speed_clip_factor=p['speed_clip_factor'] or None),
+        sensors=SensorConfig(
+            speed_std=p['odom_speed_std'],
+            angular_speed_std=p['odom_angular_speed_std'],
+            max_range=p['max_range'],
+            field_of_view=p['field_of_view'],
+            range_std=p['range_std'],
+            bearing_std=p['bearing_std'],
+            miss_probability=p['miss_probability'],
+            clutter_rate=p['clutter_rate'],
+        ),
+    )
+
+
+class HsfmSimNode(EpisodeNode):
+    """Steps the simulator on a wall-clock timer (``real_time_factor``) and publishes every tick."""
+
+    def __init__(self, **node_options: Any) -> None:
+        super().__init__('hsfm_sim', **node_options)
+        self.params = declare_defaults(self, 'dynoslam_sim')
+        p = self.params
+        num_pedestrians = p['num_pedestrians'] if p['num_pedestrians'] >= 0 else None
+        self.scenario = generate_scenario(p['seed'], num_pedestrians=num_pedestrians)
+        self.sim = Simulation(self.scenario, simulation_config(p))
+        self.autopilot = GoToGoalController() if p['autopilot'] else None
+        self.command: tuple[float, float] = (0.0, 0.0)
+        self.command_time_ns: int | None = None  # sim time of the last external cmd_vel
+        self.dead_reckoned = self.scenario.robot_start
+        self.started = False
+        self.wait_started = time.monotonic()
+
+        self.clock_pub = self.create_publisher(Clock, 'clock', SENSOR_QOS)
+        self.odom_pub = self.create_publisher(OdometryMsg, 'odom', SENSOR_QOS)
+        self.detections_pub = self.create_publisher(RangeBearingArray, 'detections', SENSOR_QOS)
+        self.truth_pub = self.create_publisher(AgentStateArray, 'ground_truth', SENSOR_QOS)
+        self.markers_pub = self.create_publisher(MarkerArray, 'sim/markers', SENSOR_QOS)
+        self.create_subscription(Twist, 'cmd_vel', self.on_cmd_vel, COMMAND_QOS)
+        period = self.sim.tick_period_ns * 1e-9 / p['real_time_factor']
+        self.timer = self.create_timer(period, self.on_tick)
+        self.get_logger().info(
+            f'seed {p["seed"]}: {self.scenario.num_pedestrians} pedestrians, robot {self.scenario.robot_start} '
+            f'-> goal {self.scenario.robot_goal}, tick {self.sim.tick_period_ns * 1e-9:.3f} s, '
+            f'real-time factor {p["real_time_factor"]}'
+        )
+
+    def on_cmd_vel(self, message: Twist) -> None:
+        """Take an external command; from the first one on, the autopilot is off."""
+        speed, angular_speed = message.linear.x, message.angular.z
+        if not (math.isfinite(speed) and math.isfinite(angular_speed)):
+            self.get_logger().warning(f'ignoring non-finite cmd_vel ({speed}, {angular_speed})')
+            return
+        if self.autopilot is not None:
+            self.get_logger().info('cmd_vel received: autopilot off')
+            self.autopilot = None
+        self.command = (speed, angular_speed)
+        self.command_time_ns = self.sim.time_ns
+
+    def ready_to_start(self) -> bool:
+        """True once the awaited subscribers are there (or the wait timed out)."""
+        wanted = self.params['start_after_subscribers']
+        publishers = (self.clock_pub, self.odom_pub, self.detections_pub, self.truth_pub, self.markers_pub)
+        if all(pub.get_subscription_count() >= wanted for pub in publishers):
+            return True
+        if time.monotonic() - self.wait_started > self.params['start_timeout']:
+            self.get_logger().warning(f'starting without {wanted} subscriber(s) on each of {WAITED_TOPICS}')
+            return True
+        return False
+
+    def current_command(self) -> tuple[float, float]:
+        """Autopilot, the last fresh external command, or a stop when that is stale."""
+        robot = self.sim.robot
+        if self.autopilot is not None:
+            return self.autopilot.command(robot.x, robot.y, robot.heading, self.scenario.robot_goal)
+        age_s = (self.sim.time_ns - (self.command_time_ns or 0)) * 1e-9
+        if age_s > self.params['cmd_vel_timeout']:
+            self.get_logger().warning(f'cmd_vel is {age_s:.2f} s old: stopping', throttle_duration_sec=2.0)
+            return 0.0, 0.0
+        return self.command
+
+    def on_tick(self) -> None:
+        """Advance one control tick and publish everything measured at its end."""
+        if not self.started:
+            if not self.ready_to_start():
+                return
+            self.started = True
+            self.publish_observation(None)
+            return
+        if self.sim.status is not Status.RUNNING:
+            return
+        odometry = self.sim.advance(*self.current_command())
+        self.publish_observation(odometry)
+        if self.sim.status is not Status.RUNNING:
+            self.end_episode()
+
+    def publish_observation(self, odometry: Odometry | None) -> None:
+        """Clock first, then odometry (not at t = 0), detections, ground truth and markers."""
+        now = self.sim.time_ns
+        observation = self.sim.observe()
+        self.clock_pub.publish(messages.clock_message(now))
+        if odometry is not None:
+            self.dead_reckon(odometry)
+            self.odom_pub.publish(messages.odometry_message(now, odometry, self.dead_reckoned))
+        self.detections_pub.publish(messages.detections_message(now, observation.detections))
+        self.truth_pub.publish(messages.ground_truth_message(now, observation.ground_truth))
+        self.markers_pub.publish(
+            messages.agent_markers(
+                now,
+                observation.ground_truth,
+                list(self.scenario.radii),
+                self.scenario.robot_radius,
+                self.scenario.robot_goal,
+            )
+        )
+
+    def dead_reckon(self, odometry: Odometry) -> None:
+        """Integrate the measured twist over one tick (unicycle, old heading)."""
+        x, y, heading = self.dead_reckoned
+        dt = self.sim.tick_period_ns * 1e-9
+        self.dead_reckoned = (
+            x + odometry.speed * math.cos(heading) * dt,
+            y + odometry.speed * math.sin(heading) * dt,
+            math.remainder(heading + odometry.angular_speed * dt, 2.0 * math.pi),
+        )
+
+    def end_episode(self) -> None:
+        """Log the outcome; end the process if configured to (exit code 1 if the physics diverged)."""
+        status = self.sim.status
+        sim_time = self.sim.time_ns * 1e-9
+        log = self.get_logger().error if status is Status.DIVERGED else self.get_logger().info
+        log(f'episode ended at t = {sim_time:.1f} s: {status.value}')
+        if self.params['exit_at_episode_end']:
+            self.finished.set_result(1 if status is Status.DIVERGED else 0)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``hsfm_sim``."""
+    return run_node(HsfmSimNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
