@@ -103,7 +103,7 @@ def test_cmd_vel_switches_the_autopilot_off_and_bad_commands_are_ignored(ros_con
     probe.cmd_pub.publish(nan)
     assert spin_until([], lambda: len(probe.received['ground_truth']) >= stopped_at + 5)
     assert sim.command == (0.0, 0.0)
-    robot_x = [m.agents[0].position.x for m in probe.received['ground_truth'][stopped_at:]]
+    robot_x = [m.agents[0].position.x for m in probe.received['ground_truth'][-3:]]  # after any in flight
     assert max(robot_x) - min(robot_x) < 1e-12  # the robot stands still
 
     turn = Twist()
@@ -111,7 +111,6 @@ def test_cmd_vel_switches_the_autopilot_off_and_bad_commands_are_ignored(ros_con
     probe.cmd_pub.publish(turn)
     assert spin_until([], lambda: sim.command == (0.0, 5.0))
     start = len(probe.received['ground_truth'])
-    assert spin_until([], lambda: len(probe.received['ground_truth']) >= start + 3)
-    headings = np.unwrap([m.agents[0].heading for m in probe.received['ground_truth'][start:]])
-    rates = np.diff(headings) / 0.1
-    np.testing.assert_allclose(rates[1:], math.radians(50.0), rtol=1e-9)
+    assert spin_until([], lambda: len(probe.received['ground_truth']) >= start + 5)
+    headings = np.unwrap([m.agents[0].heading for m in probe.received['ground_truth'][-3:]])
+    np.testing.assert_allclose(np.diff(headings) / 0.1, math.radians(50.0), rtol=1e-9)

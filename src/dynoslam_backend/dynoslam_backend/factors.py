@@ -1,0 +1,79 @@
+"""The factors of the dynamic graph, all GTSAM built-ins (no Python callbacks).
+
+- robot: ``PriorFactorPose2`` on the first pose, ``BetweenFactorPose2`` per odometry interval;
+- detections: ``BearingRangeFactor2D`` (optionally Huber-robust);
+- CVM prior: velocity nodes with ``BetweenFactorPoint2(v_{i-1}, v_i, 0, sigma_a dt)`` and the linear
+  kinematic relation p_i = p_{i-1} + v_i dt as a ``JacobianFactor`` in a ``LinearContainerFactor`` (exact
+  for a linear relation; evaluated in C++);
+- learned displacement prior: ``BetweenFactorPoint2(p_{i-1}, p_i, mu dt, Sigma dt^2)``.
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+
+from dynoslam_backend.inputs import OdometryInput
+
+_ZERO2 = np.zeros(2)
+
+
+def pose_prior(key: int, pose: gtsam.Pose2, covariance: np.ndarray) -> gtsam.PriorFactorPose2:
+    """Anchor a robot pose (covariance in Pose2 tangent coordinates x, y, theta)."""
+    return gtsam.PriorFactorPose2(key, pose, gtsam.noiseModel.Gaussian.Covariance(covariance))
+
+
+def odometry_increment(odometry: OdometryInput, dt: float) -> gtsam.Pose2:
+    """Relative motion of a unicycle holding (v, omega) for ``dt``: the exponential of the twist."""
+    return gtsam.Pose2.Expmap(np.array([odometry.speed * dt, 0.0, odometry.angular_speed * dt]))
+
+
+def odometry_factor(
+    previous: int, current: int, odometry: OdometryInput, dt: float, lateral_std: float, inflation: float = 1.0
+) -> gtsam.BetweenFactorPose2:
+    """Odometry between consecutive poses; the twist noise maps to (sigma_v dt, lateral floor, sigma_w dt)."""
+    sigmas = inflation * np.array([odometry.speed_std * dt, lateral_std, odometry.angular_speed_std * dt])
+    return gtsam.BetweenFactorPose2(
+        previous, current, odometry_increment(odometry, dt), gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+    )
+
+
+def detection_factor(
+    pose: int, point: int, range_: float, bearing: float, range_std: float, bearing_std: float, huber_k: float
+) -> gtsam.BearingRangeFactor2D:
+    """One range-bearing detection of a pedestrian position."""
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([bearing_std, range_std]))
+    if huber_k > 0:
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k), noise)
+    return gtsam.BearingRangeFactor2D(pose, point, gtsam.Rot2(bearing), range_, noise)
+
+
+def kinematic_factor(
+    previous_position: int, position: int, velocity: int, dt: float, std: float
+) -> gtsam.LinearContainerFactor:
+    """p_i - p_{i-1} - v_i dt = 0 with ``std`` (linear, so linearised at zero it is exact everywhere)."""
+    eye = np.eye(2)
+    jacobian = gtsam.JacobianFactor(
+        previous_position, -eye, position, eye, velocity, -dt * eye, _ZERO2, gtsam.noiseModel.Isotropic.Sigma(2, std)
+    )
+    origin = gtsam.Values()
+    for key in (previous_position, position, velocity):
+        origin.insert(key, _ZERO2)
+    return gtsam.LinearContainerFactor(jacobian, origin)
+
+
+def velocity_random_walk(previous: int, current: int, std: float) -> gtsam.BetweenFactorPoint2:
+    """Constant velocity up to a white-noise acceleration: v_i - v_{i-1} ~ N(0, std^2 I)."""
+    return gtsam.BetweenFactorPoint2(previous, current, _ZERO2, gtsam.noiseModel.Isotropic.Sigma(2, std))
+
+
+def displacement_factor(
+    previous: int, current: int, velocity_mean: np.ndarray, velocity_covariance: np.ndarray, dt: float
+) -> gtsam.BetweenFactorPoint2:
+    """Learned prior: p_i - p_{i-1} ~ N(mu dt, Sigma dt^2)."""
+    return gtsam.BetweenFactorPoint2(
+        previous,
+        current,
+        np.asarray(velocity_mean) * dt,
+        gtsam.noiseModel.Gaussian.Covariance(np.asarray(velocity_covariance) * dt * dt),
+    )

@@ -1,0 +1,228 @@
+"""Building the dynamic factor graph step by step: robot poses, pedestrian tracks and their motion priors.
+
+The same builder feeds the online smoother (:mod:`dynoslam_backend.slam`) and the windowed batch solve
+(:mod:`dynoslam_backend.windowed`), so both protocols optimise exactly the same graph.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from dynoslam_backend import factors
+from dynoslam_backend.inputs import DetectionsInput, OdometryInput
+from dynoslam_backend.keys import position_key, robot_key, velocity_key
+
+
+class MotionPrior(enum.Enum):
+    """Kinematic prior on pedestrian motion."""
+
+    NONE = 'none'  # L_kin = 0: positions only from detections
+    CVM = 'cvm'  # constant velocity: velocity nodes with a white-noise acceleration
+    LEARNED = 'learned'  # predicted velocity mean and covariance per pedestrian and step
+
+
+@dataclass(frozen=True)
+class VelocityPrior:
+    """A predicted velocity for the interval ending at the current step (world frame)."""
+
+    mean: np.ndarray  # (2,) [m/s]
+    covariance: np.ndarray  # (2, 2) [(m/s)^2]
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Graph and solver settings (defaults tuned on the reference scenario, see README)."""
+
+    window_steps: int = 20  # sliding window (2 s at 10 Hz)
+    motion_prior: MotionPrior = MotionPrior.CVM
+    acceleration_std: float = 1.0  # CVM white-noise acceleration [m/s^2]
+    kinematic_std: float = 1e-3  # CVM p_i = p_{i-1} + v_i dt [m]
+    odometry_lateral_std: float = 1e-3  # floor for the unicycle's lateral motion [m]
+    huber_k: float = 0.0  # > 0: Huber-robust detections with this threshold (in sigmas)
+    max_missed_steps: int = 5  # with a motion prior, track through this many missed detections
+    initial_pose_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)  # x, y [m], theta [rad]
+    fallback_velocity_std: float = 0.5  # learned prior missing for a pedestrian: CVM guess, this sigma [m/s]
+    missing_odometry_inflation: float = 10.0  # sigma factor when the last odometry stands in for a missing one
+    relinearize_threshold: float = 0.01
+    relinearize_steps: int = 1  # only the newest steps' linearisation points may still move (online)
+
+
+@dataclass
+class Track:
+    """A pedestrian's consecutive steps with a position variable."""
+
+    pedestrian: int
+    last_step: int
+    length: int = 1
+    detections: int = 1
+    missed: int = 0  # consecutive missed steps at the end
+    has_velocity: bool = False  # the last step has a velocity variable
+
+
+@dataclass
+class NewVariables:
+    """What one step adds to the graph."""
+
+    factors: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
+    values: gtsam.Values = field(default_factory=gtsam.Values)
+    pedestrians: list[int] = field(default_factory=list)  # ids with a position variable at this step
+
+
+_UNKNOWN_ODOMETRY = OdometryInput(0.0, 0.0, 1.0, 1.0)  # no odometry ever seen: anything up to ~1 m/s
+
+
+class GraphBuilder:
+    """Turns one step of odometry and detections into factors and initial values; keeps the tracks."""
+
+    def __init__(self, config: BackendConfig) -> None:
+        self.config = config
+        self.tracks: dict[int, Track] = {}
+        self.last_odometry: OdometryInput | None = None
+
+    def first_step(
+        self, step: int, pose: gtsam.Pose2, covariance: np.ndarray, detections: DetectionsInput
+    ) -> NewVariables:
+        """The anchor pose and the first detections; every track starts over."""
+        new = NewVariables()
+        key = robot_key(step)
+        new.factors.add(factors.pose_prior(key, pose, covariance))
+        new.values.insert(key, pose)
+        self.tracks = {p: Track(p, step) for p in self._add_detections(new, step, pose, detections)}
+        return new
+
+    def next_step(
+        self,
+        step: int,
+        dt: float,
+        odometry: OdometryInput | None,
+        detections: DetectionsInput,
+        previous: gtsam.Values,
+        velocity_priors: Mapping[int, VelocityPrior] | None = None,
+    ) -> NewVariables:
+        """Odometry from ``step - 1``, detections at ``step`` and the motion priors of the tracks.
+
+        ``previous`` holds the current estimates of the variables of ``step - 1`` (and of ``step - 2``
+        where they still exist). A missing odometry is replaced by the last one with inflated noise.
+        """
+        new = NewVariables()
+        used, inflation = self._odometry(odometry)
+        previous_pose = previous.atPose2(robot_key(step - 1))
+        pose = previous_pose.compose(factors.odometry_increment(used, dt))
+        new.factors.add(
+            factors.odometry_factor(
+                robot_key(step - 1), robot_key(step), used, dt, self.config.odometry_lateral_std, inflation
+            )
+        )
+        new.values.insert(robot_key(step), pose)
+        continuing = {k: t for k, t in self.tracks.items() if t.last_step == step - 1}
+        self.tracks = continuing
+        detected = self._add_detections(new, step, pose, detections)
+        for pedestrian, track in continuing.items():
+            self._add_motion_prior(new, step, dt, track, pedestrian in detected, previous, velocity_priors or {})
+        self.tracks.update({p: Track(p, step) for p in detected - continuing.keys()})
+        return new
+
+    def _odometry(self, odometry: OdometryInput | None) -> tuple[OdometryInput, float]:
+        if odometry is not None:
+            self.last_odometry = odometry
+            return odometry, 1.0
+        return self.last_odometry or _UNKNOWN_ODOMETRY, self.config.missing_odometry_inflation
+
+    def _add_detections(self, new: NewVariables, step: int, pose: gtsam.Pose2, detections: DetectionsInput) -> set[int]:
+        for pedestrian, range_, bearing, range_std, bearing_std in zip(
+            detections.ids.tolist(),
+            detections.ranges,
+            detections.bearings,
+            detections.range_stds,
+            detections.bearing_stds,
+            strict=True,
+        ):
+            key = position_key(pedestrian, step)
+            new.factors.add(
+                factors.detection_factor(
+                    robot_key(step), key, range_, bearing, range_std, bearing_std, self.config.huber_k
+                )
+            )
+            new.values.insert(
+                key, pose.transformFrom(np.array([range_ * math.cos(bearing), range_ * math.sin(bearing)]))
+            )
+            new.pedestrians.append(pedestrian)
+        return set(new.pedestrians)
+
+    def _add_motion_prior(
+        self,
+        new: NewVariables,
+        step: int,
+        dt: float,
+        track: Track,
+        detected: bool,
+        previous: gtsam.Values,
+        velocity_priors: Mapping[int, VelocityPrior],
+    ) -> None:
+        """Link the track's previous step to this one, or end the track."""
+        prior = self.config.motion_prior
+        can_predict = (
+            prior is not MotionPrior.NONE and track.length >= 2 and track.missed < self.config.max_missed_steps
+        )
+        if prior is MotionPrior.CVM:
+            can_predict &= track.has_velocity
+        if not (detected or can_predict):
+            del self.tracks[track.pedestrian]
+            return
+        pedestrian = track.pedestrian
+        last_position = previous.atPoint2(position_key(pedestrian, step - 1))
+        current = position_key(pedestrian, step)
+        if prior is MotionPrior.CVM:
+            self._add_cvm(new, step, dt, track, last_position, previous)
+        elif prior is MotionPrior.LEARNED and track.length >= 2:
+            velocity = velocity_priors.get(pedestrian) or self._fallback_velocity(pedestrian, step, dt, previous)
+            new.factors.add(
+                factors.displacement_factor(
+                    position_key(pedestrian, step - 1), current, velocity.mean, velocity.covariance, dt
+                )
+            )
+            if not detected:
+                new.values.insert(current, last_position + velocity.mean * dt)
+        if not detected:
+            new.pedestrians.append(pedestrian)
+        track.last_step = step
+        track.length += 1
+        track.detections += int(detected)
+        track.missed = 0 if detected else track.missed + 1
+
+    def _add_cvm(
+        self, new: NewVariables, step: int, dt: float, track: Track, last_position: np.ndarray, previous: gtsam.Values
+    ) -> None:
+        pedestrian = track.pedestrian
+        current, velocity = position_key(pedestrian, step), velocity_key(pedestrian, step)
+        if track.has_velocity:
+            last_velocity = previous.atPoint2(velocity_key(pedestrian, step - 1))
+            new.factors.add(
+                factors.velocity_random_walk(
+                    velocity_key(pedestrian, step - 1), velocity, self.config.acceleration_std * dt
+                )
+            )
+        else:
+            last_velocity = (new.values.atPoint2(current) - last_position) / dt
+        if not new.values.exists(current):
+            new.values.insert(current, last_position + last_velocity * dt)
+        new.values.insert(velocity, last_velocity)
+        new.factors.add(
+            factors.kinematic_factor(
+                position_key(pedestrian, step - 1), current, velocity, dt, self.config.kinematic_std
+            )
+        )
+        track.has_velocity = True
+
+    def _fallback_velocity(self, pedestrian: int, step: int, dt: float, previous: gtsam.Values) -> VelocityPrior:
+        """CVM from the estimates when the learned prior has nothing for this pedestrian."""
+        before = position_key(pedestrian, step - 2)
+        last = previous.atPoint2(position_key(pedestrian, step - 1))
+        mean = (last - previous.atPoint2(before)) / dt if previous.exists(before) else np.zeros(2)
+        return VelocityPrior(mean, np.eye(2) * self.config.fallback_velocity_std**2)

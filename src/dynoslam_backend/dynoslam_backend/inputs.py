@@ -1,0 +1,76 @@
+"""What the backend consumes each step, validated: bad values are dropped with a reason, never raised."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class OdometryInput:
+    """Measured robot speed and turn rate over the interval ending at this step, with their sigmas."""
+
+    speed: float
+    angular_speed: float
+    speed_std: float
+    angular_speed_std: float
+
+    def problem(self) -> str | None:
+        """Why this odometry is unusable, or None."""
+        values = (self.speed, self.angular_speed, self.speed_std, self.angular_speed_std)
+        if not all(math.isfinite(v) for v in values):
+            return f'non-finite odometry {values}'
+        if self.speed_std <= 0 or self.angular_speed_std <= 0:
+            return f'non-positive odometry sigma ({self.speed_std}, {self.angular_speed_std})'
+        return None
+
+
+@dataclass(frozen=True)
+class DetectionsInput:
+    """Range-bearing detections in the robot frame (ids from the sensor's association)."""
+
+    ids: np.ndarray  # (K,) integer
+    ranges: np.ndarray  # (K,)
+    bearings: np.ndarray  # (K,)
+    range_stds: np.ndarray  # (K,)
+    bearing_stds: np.ndarray  # (K,)
+
+    @staticmethod
+    def empty() -> DetectionsInput:
+        """No detections."""
+        nothing = np.zeros(0)
+        return DetectionsInput(np.zeros(0, dtype=np.int64), nothing, nothing, nothing, nothing)
+
+    def valid(self) -> tuple[DetectionsInput, list[str]]:
+        """The usable detections and why the others were dropped (non-finite, negative range, duplicate id)."""
+        ok = np.isfinite(self.ranges) & np.isfinite(self.bearings)
+        ok &= np.isfinite(self.range_stds) & np.isfinite(self.bearing_stds)
+        ok &= (self.ranges >= 0) & (self.range_stds > 0) & (self.bearing_stds > 0)
+        _, first = np.unique(self.ids, return_index=True)
+        unique = np.zeros(len(self.ids), dtype=bool)
+        unique[first] = True
+        problems = [f'{(~ok).sum()} detection(s) with non-finite, negative or zero-sigma values'] if (~ok).any() else []
+        if (~unique).any():
+            problems.append(f'{(~unique).sum()} duplicate id(s) {sorted(set(self.ids[~unique].tolist()))}')
+        keep = ok & unique
+        return (
+            DetectionsInput(
+                self.ids[keep].astype(np.int64),
+                self.ranges[keep],
+                self.bearings[keep],
+                self.range_stds[keep],
+                self.bearing_stds[keep],
+            ),
+            problems,
+        )
+
+
+@dataclass(frozen=True)
+class StepInput:
+    """One backend step: measurement time, odometry since the previous step (None for the first), detections."""
+
+    time_ns: int
+    odometry: OdometryInput | None
+    detections: DetectionsInput = field(default_factory=DetectionsInput.empty)
