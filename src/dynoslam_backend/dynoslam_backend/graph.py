@@ -39,17 +39,19 @@ class VelocityPrior:
 class BackendConfig:
     """Graph and solver settings (defaults tuned on the reference scenario, see README)."""
 
-    window_steps: int = 20  # sliding window (2 s at 10 Hz)
+    window_steps: int = 20  # sliding window (2 s at 10 Hz); the online smoother keeps W to W + rebuild_period
+    rebuild_period: int = 20  # online: steps between two rebuilds of the smoother over the newest W steps
     motion_prior: MotionPrior = MotionPrior.CVM
-    acceleration_std: float = 1.0  # CVM white-noise acceleration [m/s^2]
+    acceleration_std: float = 1.2  # CVM white-noise acceleration [m/s^2]
     kinematic_std: float = 1e-3  # CVM p_i = p_{i-1} + v_i dt [m]
     odometry_lateral_std: float = 1e-3  # floor for the unicycle's lateral motion [m]
     huber_k: float = 0.0  # > 0: Huber-robust detections with this threshold (in sigmas)
     max_missed_steps: int = 5  # with a motion prior, track through this many missed detections
     initial_pose_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)  # x, y [m], theta [rad]
     fallback_velocity_std: float = 0.5  # learned prior missing for a pedestrian: CVM guess, this sigma [m/s]
-    missing_odometry_inflation: float = 10.0  # sigma factor when the last odometry stands in for a missing one
+    missing_odometry_inflation: float = 3.0  # sigma factor when the last odometry stands in for a missing one
     relinearize_threshold: float = 0.01
+    forecast_acceleration_density: float = 0.3  # CVM forecast white-noise acceleration q [m^2/s^3]
     relinearize_steps: int = 1  # only the newest steps' linearisation points may still move (online)
 
 
@@ -74,7 +76,7 @@ class NewVariables:
     pedestrians: list[int] = field(default_factory=list)  # ids with a position variable at this step
 
 
-_UNKNOWN_ODOMETRY = OdometryInput(0.0, 0.0, 1.0, 1.0)  # no odometry ever seen: anything up to ~1 m/s
+_UNKNOWN_ODOMETRY = OdometryInput(0.0, 0.0, 1.0, 1.0)  # no odometry seen yet: standing, give or take 1 m/s, 1 rad/s
 
 
 class GraphBuilder:
@@ -123,7 +125,7 @@ class GraphBuilder:
         continuing = {k: t for k, t in self.tracks.items() if t.last_step == step - 1}
         self.tracks = continuing
         detected = self._add_detections(new, step, pose, detections)
-        for pedestrian, track in continuing.items():
+        for pedestrian, track in list(continuing.items()):
             self._add_motion_prior(new, step, dt, track, pedestrian in detected, previous, velocity_priors or {})
         self.tracks.update({p: Track(p, step) for p in detected - continuing.keys()})
         return new
@@ -132,7 +134,9 @@ class GraphBuilder:
         if odometry is not None:
             self.last_odometry = odometry
             return odometry, 1.0
-        return self.last_odometry or _UNKNOWN_ODOMETRY, self.config.missing_odometry_inflation
+        if self.last_odometry is None:
+            return _UNKNOWN_ODOMETRY, 1.0
+        return self.last_odometry, self.config.missing_odometry_inflation
 
     def _add_detections(self, new: NewVariables, step: int, pose: gtsam.Pose2, detections: DetectionsInput) -> set[int]:
         for pedestrian, range_, bearing, range_std, bearing_std in zip(

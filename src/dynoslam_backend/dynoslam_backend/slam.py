@@ -1,15 +1,18 @@
-"""Online dynamic SLAM: iSAM2 as a fixed-lag smoother over a sliding window of steps.
+"""Online dynamic SLAM: iSAM2 over a sliding window of steps, rebuilt from the window's own factors.
 
 Each step's variables are eliminated after the previous step's (constrained ordering by step), so the
-newest variables sit in the root clique: their joint marginal is cheap, and the oldest step is a set of
-leaves that ``marginalizeLeaves`` removes once it leaves the window (bounded memory and time over any run
-length). Only the newest ``relinearize_steps`` steps may be relinearised; older linearisation points are
-already accurate, and freezing them keeps every update local to the top of the tree. A failed update
-(indeterminant system, numerical trouble) is logged and the smoother restarts from the last good estimate.
+newest variables sit in the root clique and their joint marginal is cheap. Only the newest
+``relinearize_steps`` steps may be relinearised; older linearisation points are already accurate and
+freezing them keeps every update local to the top of the Bayes tree.
 
-(GTSAM's IncrementalFixedLagSmoother does the same marginalisation but leaves the ordering to CCOLAMD:
-measured here 8-12 ms per update and 35 ms for the marginals with 15 pedestrians under the CVM prior, against
-about 3 ms and 0.4 ms this way; see README.)
+The window holds between W and W + R steps (R = ``rebuild_period``): when it is full, a fresh iSAM2 is
+built from the factors of the newest W steps and the exact linearised marginal of everything older (the oldest kept step's joint
+Gaussian, as linear factors). That bounds memory and time over any run length. ISAM2.marginalizeLeaves would give a strict
+W-step window, but in gtsam 4.3 it loses variables whose clique also holds newer frontals (later
+"Requested variable ... is not in this VectorValues"), and IncrementalFixedLagSmoother, which avoids that,
+leaves the ordering to CCOLAMD: measured here 8-12 ms per update and 35 ms for the marginals with 15
+pedestrians under the CVM prior. A failed update (indeterminant system, numerical trouble) is logged and
+the smoother restarts from the last good estimate.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from dynoslam_backend.inputs import DetectionsInput, OdometryInput, StepInput
 from dynoslam_backend.keys import position_key, robot_key, velocity_key
 
 LOG = logging.getLogger(__name__)
+SOLVER_ERRORS = (RuntimeError, IndexError, ValueError)  # what gtsam raises on an ill-posed or broken update
 _RESTART_POSE_STD = (0.05, 0.05, 0.02)  # added to the last covariance when restarting after a failure
 
 
@@ -72,6 +76,7 @@ class DynamicSlam:
         self.latest = gtsam.Values()  # filtered estimates of the newest step's variables
         self.previous = gtsam.Values()  # and of the step before
         self.pedestrians_at: dict[int, list[int]] = {}  # step -> ids with a position variable (window only)
+        self.retired: list[tuple[int, np.ndarray, dict[int, np.ndarray]]] = []  # left the window, smoothed
         self._new_smoother()
 
     def _new_smoother(self) -> None:
@@ -81,6 +86,8 @@ class DynamicSlam:
         params.findUnusedFactorSlots = True  # reuse the slots of marginalised factors: bounded memory
         self.smoother = gtsam.ISAM2(params)
         self.keys_at: dict[int, list[int]] = {}  # step -> its variables still in the window
+        self.factors_at: dict[int, gtsam.NonlinearFactorGraph] = {}  # step -> the factors it added
+        self.anchor = gtsam.NonlinearFactorGraph()  # marginal of the steps before the window
 
     def reset(self, initial_pose: tuple[float, float, float] | None = None) -> None:
         """Forget everything (for example when time jumps backwards); start again at ``initial_pose``."""
@@ -110,7 +117,7 @@ class DynamicSlam:
             new = self.builder.next_step(step, dt, odometry, detections, known, velocity_priors)
         try:
             self._apply(step, new)
-        except RuntimeError as error:
+        except SOLVER_ERRORS as error:
             problems.append(f'smoother update failed ({error}); restarted from the last estimate')
             LOG.warning(problems[-1])
             self._apply(step, self._restart(step, odometry, dt, detections))
@@ -118,32 +125,86 @@ class DynamicSlam:
         return self._estimate(step, step_input.time_ns, dt, set(detections.ids.tolist()), problems)
 
     def _apply(self, step: int, new: NewVariables) -> None:
-        """iSAM2 update in step order with old linearisation points frozen, then drop the oldest step."""
+        """iSAM2 update in step order with old linearisation points frozen, then drop the oldest step.
+
+        The steps that may change (the newest ``relinearize_steps`` and the one below them) are always
+        re-eliminated, grouped by step: CCOLAMD needs every group index below the number of re-eliminated
+        variables, which this guarantees (one robot pose per step).
+        """
         self.keys_at[step] = list(new.values.keys())
-        fresh_from = step - self.config.relinearize_steps
+        top = max(min(self.keys_at), step - self.config.relinearize_steps - 1)
         params = gtsam.ISAM2UpdateParams()
-        groups, frozen = gtsam.KeyGroupMap(), gtsam.KeyList()
+        groups, frozen, reeliminate = gtsam.KeyGroupMap(), gtsam.KeyList(), gtsam.KeyList()
         for key_step, keys in self.keys_at.items():
             for key in keys:
-                if key_step >= fresh_from - 1:
-                    groups.insert2(key, key_step - fresh_from + 2)
-                if key_step < fresh_from:
+                if key_step >= top:
+                    groups.insert2(key, key_step - top)
+                    if key_step < step:
+                        reeliminate.push_back(key)
+                if key_step <= top:
                     frozen.push_back(key)
-        params.constrainedKeys, params.noRelinKeys = groups, frozen
+        params.constrainedKeys, params.noRelinKeys, params.extraReelimKeys = groups, frozen, reeliminate
         self.smoother.update(new.factors, new.values, params)
+        self.factors_at[step] = new.factors
         self.pedestrians_at[step] = new.pedestrians
-        oldest = step - self.config.window_steps
-        self.pedestrians_at.pop(oldest, None)
-        if oldest in self.keys_at:
-            leaves = gtsam.KeyList()
-            for key in self.keys_at.pop(oldest):
-                leaves.push_back(key)
-            self.smoother.marginalizeLeaves(leaves)
+        if len(self.keys_at) >= self.config.window_steps + self.config.rebuild_period:
+            self._rebuild(step - self.config.window_steps + 1)
+
+    def _rebuild(self, first: int) -> None:
+        """A fresh iSAM2 over steps ``first``..newest: their factors plus the marginal of everything older.
+
+        The factors of the steps up to ``first`` (and the previous marginal) are linearised at the current
+        estimate and the older variables eliminated: what remains is the exact Gaussian marginal on the
+        variables of ``first``, kept as linear factors (their linearisation point is fixed from then on).
+        """
+        everything = self.smoother.calculateEstimate()
+        for step in [s for s in self.keys_at if s < first]:
+            self.retired.append((step, *self._step_from(everything, step)))
+        removed = gtsam.NonlinearFactorGraph()
+        removed.push_back(self.anchor)
+        for step in [s for s in self.factors_at if s <= first]:
+            removed.push_back(self.factors_at[step])
+        ordering = gtsam.Ordering()
+        for step in sorted(s for s in self.keys_at if s < first):
+            for key in self.keys_at[step]:
+                ordering.push_back(key)
+        _, marginal = removed.linearize(everything).eliminatePartialSequential(ordering)
+        anchor = gtsam.NonlinearFactorGraph()
+        for index in range(marginal.size()):
+            if (factor := marginal.at(index)) is not None:
+                anchor.add(gtsam.LinearContainerFactor(factor, everything))
+        kept = {s: k for s, k in self.keys_at.items() if s >= first}
+        factors = {s: f for s, f in self.factors_at.items() if s > first}
+        pedestrians = {s: p for s, p in self.pedestrians_at.items() if s >= first}
+        self._new_smoother()
+        self.keys_at, self.factors_at, self.pedestrians_at, self.anchor = kept, factors, pedestrians, anchor
+        graph, values, groups = gtsam.NonlinearFactorGraph(), gtsam.Values(), gtsam.KeyGroupMap()
+        graph.push_back(anchor)
+        for step_factors in factors.values():
+            graph.push_back(step_factors)
+        for step, keys in kept.items():
+            for key in keys:
+                values.insert(
+                    key, everything.atPose2(key) if gtsam.Symbol(key).chr() == ord('x') else everything.atPoint2(key)
+                )
+                groups.insert2(key, step - first)
+        params = gtsam.ISAM2UpdateParams()
+        params.constrainedKeys = groups
+        self.smoother.update(graph, values, params)
+
+    def _step_from(self, values: gtsam.Values, step: int) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+        """Robot pose and pedestrian positions of ``step`` in ``values``."""
+        pose = _pose_array(values.atPose2(robot_key(step)))
+        return pose, {p: values.atPoint2(position_key(p, step)) for p in self.pedestrians_at.get(step, [])}
 
     def _restart(
         self, step: int, odometry: OdometryInput | None, dt: float, detections: DetectionsInput
     ) -> NewVariables:
         """A fresh smoother anchored at the predicted pose with the last covariance, inflated."""
+        if step == 0:
+            self._new_smoother()
+            self.pedestrians_at.clear()
+            return self.builder.first_step(step, self.initial_pose, self.initial_covariance, detections)
         pose = self.latest.atPose2(robot_key(step - 1))
         if odometry is not None:
             pose = pose.compose(odometry_increment(odometry, dt))
@@ -155,7 +216,7 @@ class DynamicSlam:
     def _robot_covariance(self, step: int) -> np.ndarray:
         try:
             return self.smoother.marginalCovariance(robot_key(step))
-        except RuntimeError:  # the failed update may have left no usable marginal
+        except SOLVER_ERRORS:  # the failed update may have left no usable marginal
             return np.diag(np.square(_RESTART_POSE_STD))
 
     def _estimate(self, step: int, time_ns: int, dt: float, detected: set[int], problems: list[str]) -> StepEstimate:
@@ -212,9 +273,12 @@ class DynamicSlam:
             for p in sorted(tracked)
         }
 
-    def estimate_at(self, step: int) -> tuple[np.ndarray, dict[int, np.ndarray]]:
-        """Current (smoothed) robot pose and pedestrian positions of a step still in the window."""
-        pose = _pose_array(self.smoother.calculateEstimatePose2(robot_key(step)))
-        return pose, {
-            p: self.smoother.calculateEstimatePoint2(position_key(p, step)) for p in self.pedestrians_at.get(step, [])
-        }
+    def window(self) -> list[tuple[int, np.ndarray, dict[int, np.ndarray]]]:
+        """(step, robot pose, pedestrian positions) of every step still in the window, smoothed, oldest first."""
+        everything = self.smoother.calculateEstimate()
+        return [(step, *self._step_from(everything, step)) for step in sorted(self.keys_at)]
+
+    def pop_retired(self) -> list[tuple[int, np.ndarray, dict[int, np.ndarray]]]:
+        """Smoothed estimates of the steps that left the window since the last call (as in :meth:`window`)."""
+        retired, self.retired = self.retired, []
+        return retired

@@ -1,0 +1,293 @@
+"""In-process evaluation of the backend on seeded simulated episodes (evaluation-protocol.md, "Metrics").
+
+An episode is simulated once (robot driven by the simulator's go-to-goal controller until the planner
+exists), then estimated under both protocols:
+
+- windowed: consecutive windows of W steps, each anchored at the true pose of its first step and solved
+  exactly; metrics averaged over windows (the reference's Table I protocol);
+- online: one pass of the sliding-window smoother; the estimate of step t taken when t is the newest
+  (filtered) and when t leaves the window (smoothed), CVM forecasts from the filtered estimates.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from dynoslam_backend.forecast import cvm_forecast
+from dynoslam_backend.graph import BackendConfig
+from dynoslam_backend.inputs import DetectionsInput, OdometryInput, StepInput
+from dynoslam_backend.slam import DynamicSlam, StepEstimate
+from dynoslam_backend.windowed import solve_window
+from dynoslam_sim.controller import GoToGoalController
+from dynoslam_sim.scenario import generate_scenario
+from dynoslam_sim.sensors import Detections, SensorConfig
+from dynoslam_sim.simulation import GroundTruth, Simulation, SimulationConfig, Status
+from dynoslam_tools import metrics
+
+HORIZONS = (10, 20)  # 1 s and 2 s at 10 Hz
+
+
+@dataclass(frozen=True)
+class EvaluationConfig:
+    """What to simulate and how to estimate it."""
+
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    max_duration: float = 25.0
+    num_pedestrians: int | None = None  # None: uniform 1..15
+    forecast_horizon: int = 20
+    protocols: tuple[str, ...] = ('windowed', 'online')
+
+
+@dataclass(frozen=True)
+class Recording:
+    """One simulated episode: the backend's inputs and the truth at every step."""
+
+    seed: int
+    inputs: list[StepInput]
+    truth: list[GroundTruth]
+
+
+def detections_input(detections: Detections) -> DetectionsInput:
+    """Simulator detections as backend input."""
+    count = len(detections.ids)
+    return DetectionsInput(
+        detections.ids.astype(np.int64),
+        detections.ranges,
+        detections.bearings,
+        np.full(count, detections.range_std),
+        np.full(count, detections.bearing_std),
+    )
+
+
+def simulate(seed: int, config: EvaluationConfig) -> Recording:
+    """Run one episode with the go-to-goal controller and record inputs and truth per tick."""
+    scenario = generate_scenario(seed, num_pedestrians=config.num_pedestrians)
+    sim = Simulation(scenario, SimulationConfig(max_duration=config.max_duration, sensors=config.sensors))
+    controller = GoToGoalController()
+    observation = sim.observe()
+    inputs = [StepInput(observation.time_ns, None, detections_input(observation.detections))]
+    truth = [observation.ground_truth]
+    while sim.status is Status.RUNNING:
+        robot = sim.robot
+        odometry = sim.advance(*controller.command(robot.x, robot.y, robot.heading, scenario.robot_goal))
+        observation = sim.observe()
+        measured = OdometryInput(odometry.speed, odometry.angular_speed, odometry.speed_std, odometry.angular_speed_std)
+        inputs.append(StepInput(observation.time_ns, measured, detections_input(observation.detections)))
+        truth.append(observation.ground_truth)
+    return Recording(seed, inputs, truth)
+
+
+def _true_position(truth: GroundTruth, pedestrian: int) -> np.ndarray | None:
+    index = pedestrian - 1
+    return truth.positions[index] if 0 <= index < len(truth.positions) else None  # clutter has no truth
+
+
+def _pose_error(estimate: np.ndarray, truth: tuple[float, float, float]) -> np.ndarray:
+    """Tangent-space error at the estimate: truth = estimate (+) xi."""
+    return gtsam.Pose2.Logmap(gtsam.Pose2(*estimate).between(gtsam.Pose2(*truth)))
+
+
+@dataclass
+class _Pairs:
+    """Estimated/true pairs collected over an episode or a window."""
+
+    robot_estimated: list[np.ndarray] = field(default_factory=list)  # poses (3,)
+    robot_true: list[np.ndarray] = field(default_factory=list)
+    pedestrians_estimated: list[np.ndarray] = field(default_factory=list)  # per step (K, 2), detected only
+    pedestrians_true: list[np.ndarray] = field(default_factory=list)
+
+    def add(self, pose: np.ndarray, truth: GroundTruth, positions: dict[int, np.ndarray], detected: Iterable[int]):
+        self.robot_estimated.append(np.asarray(pose))
+        self.robot_true.append(np.asarray(truth.robot_pose))
+        pairs = [(positions[p], t) for p in detected if p in positions and (t := _true_position(truth, p)) is not None]
+        self.pedestrians_estimated.append(np.array([e for e, _ in pairs]).reshape(-1, 2))
+        self.pedestrians_true.append(np.array([t for _, t in pairs]).reshape(-1, 2))
+
+    def metrics(self, prefix: str = '') -> dict[str, float]:
+        estimated, true = np.array(self.robot_estimated), np.array(self.robot_true)
+        lm_estimated, lm_true = np.vstack(self.pedestrians_estimated), np.vstack(self.pedestrians_true)
+        return {
+            f'{prefix}robot_rmse': metrics.position_rmse(estimated[:, :2], true[:, :2]),
+            f'{prefix}lm_rmse': metrics.position_rmse(lm_estimated, lm_true) if len(lm_true) else float('nan'),
+            f'{prefix}ate': metrics.ate(estimated[:, :2], true[:, :2]),
+            f'{prefix}rpe': metrics.rpe(estimated, true) if len(true) > 1 else float('nan'),
+            f'{prefix}sde': metrics.safety_distance_error(
+                estimated[:, :2], true[:, :2], self.pedestrians_estimated, self.pedestrians_true
+            ),
+        }
+
+
+def _forecast_metrics(predicted: list[np.ndarray], covariances: list[np.ndarray], true: list[np.ndarray]):
+    if not predicted:
+        return {}
+    predicted_arr, true_arr, cov_arr = np.array(predicted), np.array(true), np.array(covariances)
+    result = metrics.prediction_errors(predicted_arr, true_arr, HORIZONS)
+    for horizon in HORIZONS:
+        known = np.isfinite(true_arr[:, horizon - 1]).all(axis=1)
+        if known.any() and len(cov_arr):
+            calibration = metrics.coverage_and_nll(
+                predicted_arr[known, horizon - 1], cov_arr[known, horizon - 1], true_arr[known, horizon - 1]
+            )
+            result.update({f'{name}_{horizon}': value for name, value in calibration.items()})
+    return result
+
+
+def _future(recording: Recording, step: int, pedestrian: int, horizon: int) -> np.ndarray:
+    """True positions at steps step+1..step+horizon (NaN past the end of the episode)."""
+    future = np.full((horizon, 2), np.nan)
+    for h in range(1, min(horizon, len(recording.truth) - 1 - step) + 1):
+        future[h - 1] = _true_position(recording.truth[step + h], pedestrian)
+    return future
+
+
+def evaluate_online(recording: Recording, config: EvaluationConfig) -> dict[str, object]:
+    """Filtered and smoothed accuracy, consistency (NEES), CVM forecasts and update latency."""
+    backend = config.backend
+    slam = DynamicSlam(backend, recording.truth[0].robot_pose)
+    filtered, smoothed = _Pairs(), _Pairs()
+    detected_at: list[set[int]] = []
+    robot_nees, pedestrian_nees, latencies = [], [], []
+    predicted, covariances, true_future = [], [], []
+    for step, (step_input, truth) in enumerate(zip(recording.inputs, recording.truth, strict=True)):
+        start = time.perf_counter()
+        estimate = slam.update(step_input)
+        latencies.append(time.perf_counter() - start)
+        detected_at.append({p.pedestrian for p in estimate.pedestrians if p.detected})
+        filtered.add(
+            estimate.robot_pose, truth, {p.pedestrian: p.position for p in estimate.pedestrians}, detected_at[-1]
+        )
+        robot_nees.append(
+            metrics.nees(_pose_error(estimate.robot_pose, truth.robot_pose)[None], estimate.robot_covariance[None])[0]
+        )
+        pedestrian_nees.extend(_pedestrian_nees(estimate, truth))
+        _collect_forecasts(recording, step, estimate, config, predicted, covariances, true_future)
+        for retired, pose, positions in slam.pop_retired():
+            smoothed.add(pose, recording.truth[retired], positions, detected_at[retired])
+    for retired, pose, positions in slam.window():
+        smoothed.add(pose, recording.truth[retired], positions, detected_at[retired])
+    return {
+        **filtered.metrics('online_'),
+        **smoothed.metrics('smoothed_'),
+        **{f'online_pred_{k}': v for k, v in _forecast_metrics(predicted, covariances, true_future).items()},
+        'online_robot_nees': float(np.mean(robot_nees)),
+        'online_robot_nees_count': len(robot_nees),
+        'online_pedestrian_nees': float(np.mean(pedestrian_nees)) if pedestrian_nees else float('nan'),
+        'online_pedestrian_nees_count': len(pedestrian_nees),
+        'update_latencies_s': latencies,
+    }
+
+
+def _pedestrian_nees(estimate: StepEstimate, truth: GroundTruth) -> list[float]:
+    rows = [
+        (t - p.position, p.position_covariance)
+        for p in estimate.pedestrians
+        if p.detected and (t := _true_position(truth, p.pedestrian)) is not None
+    ]
+    if not rows:
+        return []
+    return metrics.nees(np.array([e for e, _ in rows]), np.array([c for _, c in rows])).tolist()
+
+
+def _collect_forecasts(
+    recording: Recording,
+    step: int,
+    estimate: StepEstimate,
+    config: EvaluationConfig,
+    predicted: list,
+    covariances: list,
+    true_future: list,
+) -> None:
+    """CVM forecasts of every detected, estimated pedestrian with a velocity, against the true future."""
+    if step + 1 >= len(recording.truth):
+        return
+    step_dt = 0.1 if step == 0 else (recording.inputs[step].time_ns - recording.inputs[step - 1].time_ns) * 1e-9
+    truth = recording.truth[step]
+    for pedestrian in estimate.pedestrians:
+        if not pedestrian.detected or _true_position(truth, pedestrian.pedestrian) is None:
+            continue
+        forecast = cvm_forecast(
+            pedestrian, config.forecast_horizon, step_dt, config.backend.forecast_acceleration_density, step_dt
+        )
+        if forecast is not None:
+            predicted.append(forecast.means)
+            covariances.append(forecast.covariances)
+            true_future.append(_future(recording, step, pedestrian.pedestrian, config.forecast_horizon))
+
+
+def evaluate_windowed(recording: Recording, config: EvaluationConfig) -> dict[str, object]:
+    """Mean over windows of the per-window metrics, plus CV forecasts from each window's end."""
+    window = config.backend.window_steps
+    per_window, solve_times = [], []
+    predicted, true_future = [], []
+    for start in range(0, len(recording.inputs) - 1, window):
+        steps = recording.inputs[start : start + window]
+        if len(steps) < 2:
+            continue
+        began = time.perf_counter()
+        solved = solve_window(steps, recording.truth[start].robot_pose, config.backend)
+        solve_times.append(time.perf_counter() - began)
+        pairs = _Pairs()
+        for offset, result in enumerate(solved):
+            pairs.add(result.robot_pose, recording.truth[start + offset], result.pedestrians, result.detected)
+        per_window.append(pairs.metrics('windowed_'))
+        last = start + len(solved) - 1
+        dt = (recording.inputs[last].time_ns - recording.inputs[last - 1].time_ns) * 1e-9
+        for pedestrian in solved[-1].detected & solved[-2].pedestrians.keys():
+            if _true_position(recording.truth[last], pedestrian) is None or last + 1 >= len(recording.truth):
+                continue
+            velocity = (solved[-1].pedestrians[pedestrian] - solved[-2].pedestrians[pedestrian]) / dt
+            steps_ahead = np.arange(1, config.forecast_horizon + 1)[:, None] * dt
+            predicted.append(solved[-1].pedestrians[pedestrian] + steps_ahead * velocity)
+            true_future.append(_future(recording, last, pedestrian, config.forecast_horizon))
+    result: dict[str, object] = {key: float(np.nanmean([w[key] for w in per_window])) for key in per_window[0]}
+    if predicted:
+        errors = metrics.prediction_errors(np.array(predicted), np.array(true_future), HORIZONS)
+        result.update({f'windowed_pred_{k}': v for k, v in errors.items()})
+    result['window_solve_s'] = solve_times
+    return result
+
+
+def evaluate_episode(seed: int, config: EvaluationConfig) -> dict[str, object]:
+    """Simulate one seeded episode and evaluate it under the configured protocols."""
+    recording = simulate(seed, config)
+    result: dict[str, object] = {
+        'seed': seed,
+        'steps': len(recording.inputs),
+        'pedestrians': len(recording.truth[0].ids),
+    }
+    if 'windowed' in config.protocols:
+        result.update(evaluate_windowed(recording, config))
+    if 'online' in config.protocols:
+        result.update(evaluate_online(recording, config))
+    return result
+
+
+def summarize(results: list[dict[str, object]], backend: BackendConfig) -> dict[str, object]:
+    """Mean and 95 % interval over episodes of every metric; latency percentiles pooled over all updates."""
+    summary: dict[str, object] = {'episodes': len(results)}
+    scalar_keys = [k for k, v in results[0].items() if isinstance(v, float) and not k.endswith('_count')]
+    for key in scalar_keys:
+        mean, low, high = metrics.mean_confidence_interval([float(r[key]) for r in results if key in r])
+        summary[key] = {'mean': mean, 'ci95': [low, high]}
+    for key, dof in (('online_robot_nees', 3), ('online_pedestrian_nees', 2)):
+        if key in results[0]:
+            counts = [int(r[f'{key}_count']) for r in results]
+            pooled = float(np.nansum([float(r[key]) * c for r, c in zip(results, counts, strict=True)]) / sum(counts))
+            summary[f'{key}_pooled'] = pooled
+            summary[f'{key}_bounds95'] = list(metrics.average_nees_bounds(dof, sum(counts)))
+    for key in ('update_latencies_s', 'window_solve_s'):
+        pooled = np.concatenate([np.asarray(r[key]) for r in results if key in r] or [np.zeros(0)])
+        if len(pooled):
+            summary[key.replace('_s', '_ms')] = {
+                'median': float(np.median(pooled) * 1e3),
+                'p95': float(np.percentile(pooled, 95) * 1e3),
+                'max': float(pooled.max() * 1e3),
+            }
+    summary['backend'] = {k: (v.value if hasattr(v, 'value') else v) for k, v in vars(backend).items()}
+    return summary

@@ -1,0 +1,274 @@
+"""The backend core without ROS: factors, tracks, priors, bad input, bounded window, recovery, forecasts."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+import pytest
+
+from dynoslam_backend.evaluation import EvaluationConfig, evaluate_episode
+from dynoslam_backend.factors import odometry_increment
+from dynoslam_backend.forecast import cvm_forecast
+from dynoslam_backend.graph import BackendConfig, MotionPrior, VelocityPrior
+from dynoslam_backend.inputs import DetectionsInput, OdometryInput, StepInput
+from dynoslam_backend.slam import DynamicSlam, PedestrianEstimate
+from dynoslam_backend.windowed import solve_window
+
+DT = 0.1
+TICK_NS = 100_000_000
+SPEED_STD, TURN_STD, RANGE_STD, BEARING_STD = 0.05, 0.05, 0.05, 0.02
+
+
+@dataclass
+class Synthetic:
+    """A robot on a constant twist and pedestrians on straight lines, measured with the reference noise."""
+
+    inputs: list[StepInput]
+    robot: np.ndarray  # (T, 3)
+    pedestrians: np.ndarray  # (T, N, 2)
+
+
+def synthetic(
+    steps: int, velocities: np.ndarray, seed: int = 0, noise: float = 1.0, visible: np.ndarray | None = None
+) -> Synthetic:
+    """``velocities`` (N, 2) of pedestrians starting on a circle of 4 m around the origin; robot from (0, 0, 0)."""
+    rng = np.random.default_rng(seed)
+    count = len(velocities)
+    angles = np.linspace(0, 2 * np.pi, count, endpoint=False)
+    start = 4.0 * np.stack((np.cos(angles), np.sin(angles)), axis=1)
+    pose, speed, turn = gtsam.Pose2(0.0, 0.0, 0.0), 0.8, 0.2
+    robot, pedestrians, inputs = [], [], []
+    for step in range(steps):
+        if step > 0:
+            pose = pose.compose(gtsam.Pose2.Expmap(np.array([speed * DT, 0.0, turn * DT])))
+        positions = start + velocities * step * DT
+        robot.append([pose.x(), pose.y(), pose.theta()])
+        pedestrians.append(positions)
+        local = np.array([pose.transformTo(p) for p in positions]).reshape(-1, 2)
+        ranges = np.hypot(local[:, 0], local[:, 1]) + noise * rng.normal(0, RANGE_STD, count)
+        bearings = np.arctan2(local[:, 1], local[:, 0]) + noise * rng.normal(0, BEARING_STD, count)
+        seen = np.ones(count, dtype=bool) if visible is None else visible[step]
+        detections = DetectionsInput(
+            np.arange(1, count + 1)[seen],
+            ranges[seen],
+            bearings[seen],
+            np.full(seen.sum(), RANGE_STD),
+            np.full(seen.sum(), BEARING_STD),
+        )
+        odometry = (
+            None
+            if step == 0
+            else OdometryInput(
+                speed + noise * rng.normal(0, SPEED_STD), turn + noise * rng.normal(0, TURN_STD), SPEED_STD, TURN_STD
+            )
+        )
+        inputs.append(StepInput(step * TICK_NS, odometry, detections))
+    return Synthetic(inputs, np.array(robot), np.array(pedestrians))
+
+
+def run(data: Synthetic, config: BackendConfig, priors=None) -> list:
+    slam = DynamicSlam(config, tuple(data.robot[0]))
+    return [slam.update(step, priors(step_index) if priors else None) for step_index, step in enumerate(data.inputs)]
+
+
+def relative(pose: np.ndarray, position: np.ndarray) -> np.ndarray:
+    return gtsam.Pose2(*pose).transformTo(position)
+
+
+def lm_rmse(estimates: list, data: Synthetic, skip: int = 5) -> float:
+    """Pedestrian error relative to the robot (what the sensor observes; the robot itself drifts freely)."""
+    errors = [
+        relative(e.robot_pose, p.position) - relative(data.robot[e.step], data.pedestrians[e.step][p.pedestrian - 1])
+        for e in estimates[skip:]
+        for p in e.pedestrians
+        if p.detected
+    ]
+    return float(np.sqrt(np.mean(np.sum(np.square(errors), axis=1))))
+
+
+def test_odometry_increment_is_the_unicycle_arc() -> None:
+    odometry = OdometryInput(1.2, 0.6, SPEED_STD, TURN_STD)
+    fine = gtsam.Pose2()
+    for _ in range(10_000):  # the same twist integrated in tiny unicycle steps
+        fine = fine.compose(gtsam.Pose2(1.2 * DT / 10_000, 0.0, 0.6 * DT / 10_000))
+    arc = odometry_increment(odometry, DT)
+    np.testing.assert_allclose([arc.x(), arc.y(), arc.theta()], [fine.x(), fine.y(), fine.theta()], atol=1e-6)
+
+
+def test_without_pedestrians_the_robot_follows_its_odometry_and_grows_uncertain() -> None:
+    data = synthetic(30, np.zeros((0, 2)), noise=0.0)
+    estimates = run(data, BackendConfig())
+    np.testing.assert_allclose([e.robot_pose for e in estimates], data.robot, atol=1e-6)
+    traces = [np.trace(e.robot_covariance) for e in estimates]
+    assert all(b > a for a, b in zip(traces, traces[1:], strict=False))
+
+
+@pytest.mark.parametrize('prior', [MotionPrior.NONE, MotionPrior.CVM])
+def test_noiseless_measurements_are_recovered_exactly(prior: MotionPrior) -> None:
+    data = synthetic(60, np.array([[1.0, 0.0], [0.0, -0.8], [0.5, 0.5]]), noise=0.0)
+    estimates = run(data, BackendConfig(motion_prior=prior))
+    assert lm_rmse(estimates, data, skip=0) < 1e-6
+    np.testing.assert_allclose(estimates[-1].robot_pose, data.robot[-1], atol=1e-6)
+
+
+def test_cvm_prior_beats_no_prior_and_estimates_velocity() -> None:
+    velocities = np.array([[1.0, 0.0], [0.0, -0.8], [0.5, 0.5], [-1.2, 0.3]])
+    data = synthetic(80, velocities, seed=3)
+    none = run(data, BackendConfig(motion_prior=MotionPrior.NONE))
+    cvm = run(data, BackendConfig(motion_prior=MotionPrior.CVM))
+    assert lm_rmse(cvm, data) < 0.8 * lm_rmse(none, data)
+    final = {p.pedestrian: p.velocity for p in cvm[-1].pedestrians}
+    for pedestrian, velocity in enumerate(velocities, start=1):
+        assert np.linalg.norm(final[pedestrian] - velocity) < 0.25
+
+
+def test_learned_displacement_interface_uses_the_predicted_mean_and_covariance() -> None:
+    velocities = np.array([[1.0, 0.0], [0.0, -0.8], [0.5, 0.5]])
+    data = synthetic(60, velocities, seed=5)
+    oracle = {p: VelocityPrior(v, np.eye(2) * 0.01**2) for p, v in enumerate(velocities, start=1)}
+    learned = run(data, BackendConfig(motion_prior=MotionPrior.LEARNED), priors=lambda step: oracle)
+    wrong = {p: VelocityPrior(-v.mean, v.covariance) for p, v in oracle.items()}
+    misled = run(data, BackendConfig(motion_prior=MotionPrior.LEARNED), priors=lambda step: wrong)
+    none = run(data, BackendConfig(motion_prior=MotionPrior.NONE))
+    assert lm_rmse(learned, data) < 0.6 * lm_rmse(none, data)  # a good prior helps
+    assert lm_rmse(misled, data) > lm_rmse(none, data)  # and a confident wrong one hurts: it is really used
+    fallback = run(data, BackendConfig(motion_prior=MotionPrior.LEARNED))  # no predictor: CVM from estimates
+    assert lm_rmse(fallback, data) < 1.5 * lm_rmse(none, data)
+
+
+def test_tracks_survive_short_misses_with_a_prior_and_end_after_long_ones() -> None:
+    visible = np.ones((60, 2), dtype=bool)
+    visible[20:23, 0] = False  # 3 missed steps: predicted through
+    visible[35:50, 1] = False  # 15 missed steps: the track ends, then starts again
+    data = synthetic(60, np.array([[1.0, 0.0], [0.0, 1.0]]), seed=1, visible=visible)
+    config = BackendConfig(motion_prior=MotionPrior.CVM, max_missed_steps=5)
+    estimates = run(data, config)
+    first = [e for e in estimates[20:23]]
+    assert all(any(p.pedestrian == 1 and not p.detected for p in e.pedestrians) for e in first)
+    predicted = [p for e in first for p in e.pedestrians if p.pedestrian == 1]
+    assert all(
+        np.linalg.norm(p.position - data.pedestrians[e.step][0]) < 0.3 for e, p in zip(first, predicted, strict=True)
+    )
+    ids_at = [{p.pedestrian for p in e.pedestrians} for e in estimates]
+    assert all(2 in ids_at[s] for s in range(35, 40)) and all(2 not in ids_at[s] for s in range(41, 50))
+    assert 2 in ids_at[50] and 2 in ids_at[59]
+    none = run(data, BackendConfig(motion_prior=MotionPrior.NONE))
+    assert 1 not in {p.pedestrian for p in none[21].pedestrians}  # without a prior nothing to predict with
+
+
+def test_bad_inputs_are_dropped_with_a_reason() -> None:
+    slam = DynamicSlam(BackendConfig(), (0.0, 0.0, 0.0))
+    slam.update(
+        StepInput(
+            0,
+            None,
+            DetectionsInput(
+                np.array([1]), np.array([3.0]), np.array([0.1]), np.array([RANGE_STD]), np.array([BEARING_STD])
+            ),
+        )
+    )
+    bad = DetectionsInput(
+        np.array([1, 2, 3, 1]),
+        np.array([3.0, np.nan, -1.0, 3.1]),
+        np.array([0.1, 0.0, 0.0, 0.1]),
+        np.full(4, RANGE_STD),
+        np.full(4, BEARING_STD),
+    )
+    estimate = slam.update(StepInput(TICK_NS, OdometryInput(math.nan, 0.0, SPEED_STD, TURN_STD), bad))
+    assert [p.pedestrian for p in estimate.pedestrians] == [1]
+    problems = ' '.join(estimate.problems)
+    assert 'non-finite' in problems and 'duplicate' in problems and 'negative' in problems
+    with pytest.raises(ValueError, match='does not follow'):
+        slam.update(StepInput(TICK_NS, None))
+    with pytest.raises(ValueError, match='does not follow'):
+        slam.update(StepInput(0, None))
+    assert slam.update(StepInput(2 * TICK_NS, None)).problems == [
+        'no odometry for this step: using the last one with inflated noise'
+    ]
+
+
+def test_the_window_stays_bounded_and_retires_smoothed_steps() -> None:
+    config = BackendConfig(window_steps=10, rebuild_period=10)
+    data = synthetic(200, np.array([[1.0, 0.0], [0.0, -0.8]]), seed=2)
+    slam = DynamicSlam(config, tuple(data.robot[0]))
+    retired, sizes = [], []
+    for step in data.inputs:
+        slam.update(step)
+        retired += [s for s, _, _ in slam.pop_retired()]
+        sizes.append(slam.smoother.getLinearizationPoint().size())
+    assert max(sizes) <= (config.window_steps + config.rebuild_period) * (1 + 2 * 2)
+    assert max(sizes[100:]) == max(sizes[:100])  # not growing
+    assert retired == list(range(len(retired))) and len(retired) >= 180
+    assert [s for s, _, _ in slam.window()] == list(range(len(retired), 200))
+
+
+def test_a_failed_update_restarts_from_the_last_estimate(monkeypatch: pytest.MonkeyPatch) -> None:
+    data = synthetic(40, np.array([[1.0, 0.0]]), seed=4)
+    slam = DynamicSlam(BackendConfig(), tuple(data.robot[0]))
+    for step in data.inputs[:20]:
+        slam.update(step)
+    smoother = slam.smoother
+    monkeypatch.setattr(type(smoother), 'update', _fail_once(type(smoother).update))
+    estimate = slam.update(data.inputs[20])
+    assert any('restarted' in problem for problem in estimate.problems)
+    for step in data.inputs[21:]:
+        estimate = slam.update(step)
+    assert np.linalg.norm(estimate.robot_pose[:2] - data.robot[-1][:2]) < 0.1
+
+
+def _fail_once(update):
+    calls = []
+
+    def failing(self, *args):
+        calls.append(1)
+        if len(calls) == 1:
+            raise RuntimeError('Indeterminant linear system detected (injected)')
+        return update(self, *args)
+
+    return failing
+
+
+def test_windowed_solve_recovers_noiseless_data_exactly() -> None:
+    data = synthetic(20, np.array([[1.0, 0.0], [0.3, -0.6]]), noise=0.0)
+    solved = solve_window(data.inputs, tuple(data.robot[0]), BackendConfig())
+    np.testing.assert_allclose([s.robot_pose for s in solved], data.robot, atol=1e-6)
+    for step, result in enumerate(solved):
+        for pedestrian, position in result.pedestrians.items():
+            np.testing.assert_allclose(position, data.pedestrians[step][pedestrian - 1], atol=1e-6)
+
+
+def test_cvm_forecast_propagates_mean_and_covariance() -> None:
+    estimate = PedestrianEstimate(
+        7,
+        np.array([1.0, 2.0]),
+        np.diag([0.01, 0.02]),
+        np.array([1.0, -0.5]),
+        np.diag([0.04, 0.09]),
+        np.diag([0.001, 0.002]),
+        True,
+    )
+    forecast = cvm_forecast(estimate, horizon=20, dt=0.1, acceleration_density=0.3, step_dt=0.1)
+    np.testing.assert_allclose(forecast.means[9], [2.0, 1.5])  # 1 s ahead
+    t = 2.0
+    expected = (
+        np.diag([0.01, 0.02])
+        + 2 * t * np.diag([0.001, 0.002])
+        + t**2 * np.diag([0.04, 0.09])
+        + 0.3 * t**3 / 3 * np.eye(2)
+    )
+    np.testing.assert_allclose(forecast.covariances[-1], expected)
+    assert np.all(np.linalg.eigvalsh(forecast.covariances) > 0)
+    no_velocity = PedestrianEstimate(7, np.zeros(2), np.eye(2), None, None, None, True)
+    assert cvm_forecast(no_velocity, 20, 0.1, 0.3, 0.1) is None
+
+
+def test_evaluation_of_one_short_episode() -> None:
+    result = evaluate_episode(3, EvaluationConfig(max_duration=4.0, num_pedestrians=5))
+    assert result['steps'] == 41 or result['steps'] < 41  # ends at 4 s or at the goal
+    assert result['windowed_robot_rmse'] < 0.05 and result['windowed_lm_rmse'] < 0.15
+    assert result['online_robot_rmse'] < 0.2
+    assert 0.5 < result['online_pedestrian_nees'] < 5.0
+    assert len(result['update_latencies_s']) == result['steps']
