@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -103,7 +104,7 @@ def test_without_pedestrians_the_robot_follows_its_odometry_and_grows_uncertain(
     estimates = run(data, BackendConfig())
     np.testing.assert_allclose([e.robot_pose for e in estimates], data.robot, atol=1e-6)
     traces = [np.trace(e.robot_covariance) for e in estimates]
-    assert all(b > a for a, b in zip(traces, traces[1:], strict=False))
+    assert all(b > a for a, b in itertools.pairwise(traces))
 
 
 @pytest.mark.parametrize('prior', [MotionPrior.NONE, MotionPrior.CVM])

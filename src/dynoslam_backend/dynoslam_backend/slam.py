@@ -6,13 +6,13 @@ newest variables sit in the root clique and their joint marginal is cheap. Only 
 freezing them keeps every update local to the top of the Bayes tree.
 
 The window holds between W and W + R steps (R = ``rebuild_period``): when it is full, a fresh iSAM2 is
-built from the factors of the newest W steps and the exact linearised marginal of everything older (the oldest kept step's joint
-Gaussian, as linear factors). That bounds memory and time over any run length. ISAM2.marginalizeLeaves would give a strict
-W-step window, but in gtsam 4.3 it loses variables whose clique also holds newer frontals (later
-"Requested variable ... is not in this VectorValues"), and IncrementalFixedLagSmoother, which avoids that,
-leaves the ordering to CCOLAMD: measured here 8-12 ms per update and 35 ms for the marginals with 15
-pedestrians under the CVM prior. A failed update (indeterminant system, numerical trouble) is logged and
-the smoother restarts from the last good estimate.
+built from the factors of the newest W steps and the exact linearised marginal of everything older (the
+oldest kept step's joint Gaussian, as linear factors). That bounds memory and time over any run length.
+ISAM2.marginalizeLeaves would give a strict W-step window, but in gtsam 4.3 it loses variables whose
+clique also holds newer frontals (later "Requested variable ... is not in this VectorValues"), and
+IncrementalFixedLagSmoother, which avoids that, leaves the ordering to CCOLAMD: measured here 8-12 ms per
+update and 35 ms for the marginals with 15 pedestrians under the CVM prior. A failed update (indeterminant
+system, numerical trouble) is logged and the smoother restarts from the last good estimate.
 """
 
 from __future__ import annotations
