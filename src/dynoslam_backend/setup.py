@@ -17,5 +17,5 @@ setup(
     maintainer_email='maintainers@dynoslam.org',
     description='GTSAM dynamic SLAM of the robot and the moving pedestrians around it.',
     license='Apache-2.0',
-    entry_points={'console_scripts': []},
+    entry_points={'console_scripts': ['dynamic_slam = dynoslam_backend.dynamic_slam_node:main']},
 )

@@ -42,7 +42,7 @@ class BackendConfig:
     window_steps: int = 20  # sliding window (2 s at 10 Hz); the online smoother keeps W to W + rebuild_period
     rebuild_period: int = 20  # online: steps between two rebuilds of the smoother over the newest W steps
     motion_prior: MotionPrior = MotionPrior.CVM
-    acceleration_std: float = 1.2  # CVM white-noise acceleration [m/s^2]
+    acceleration_std: float = 1.5  # CVM white-noise acceleration [m/s^2]
     kinematic_std: float = 1e-3  # CVM p_i = p_{i-1} + v_i dt [m]
     odometry_lateral_std: float = 1e-3  # floor for the unicycle's lateral motion [m]
     huber_k: float = 0.0  # > 0: Huber-robust detections with this threshold (in sigmas)

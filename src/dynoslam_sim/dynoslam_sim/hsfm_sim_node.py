@@ -8,6 +8,8 @@ from typing import Any
 
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry as OdometryMsg
+from rclpy.duration import Duration
+from rclpy.publisher import Publisher
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from visualization_msgs.msg import MarkerArray
@@ -29,7 +31,7 @@ SENSOR_QOS = QoSProfile(
     durability=DurabilityPolicy.VOLATILE,
 )
 COMMAND_QOS = SENSOR_QOS
-WAITED_TOPICS = ('clock', 'odom', 'detections', 'ground_truth', 'sim/markers')
+ACK_TIMEOUT_S = 5.0  # [s wall] at episode end, for all topics together
 
 
 def simulation_config(p: dict[str, Any]) -> SimulationConfig:
@@ -97,14 +99,28 @@ class HsfmSimNode(EpisodeNode):
         self.command = (speed, angular_speed)
         self.command_time_ns = self.sim.time_ns
 
+    def wanted_subscribers(self) -> dict[str, tuple[Publisher, int]]:
+        """Topic -> (publisher, subscribers to wait for): every topic, and odom and detections possibly more."""
+        every, sensors = self.params['start_after_subscribers'], self.params['start_after_sensor_subscribers']
+        return {
+            'clock': (self.clock_pub, every),
+            'odom': (self.odom_pub, max(every, sensors)),
+            'detections': (self.detections_pub, max(every, sensors)),
+            'ground_truth': (self.truth_pub, every),
+            'sim/markers': (self.markers_pub, every),
+        }
+
     def ready_to_start(self) -> bool:
         """True once the awaited subscribers are there (or the wait timed out)."""
-        wanted = self.params['start_after_subscribers']
-        publishers = (self.clock_pub, self.odom_pub, self.detections_pub, self.truth_pub, self.markers_pub)
-        if all(pub.get_subscription_count() >= wanted for pub in publishers):
+        missing = {
+            topic: wanted
+            for topic, (pub, wanted) in self.wanted_subscribers().items()
+            if pub.get_subscription_count() < wanted
+        }
+        if not missing:
             return True
         if time.monotonic() - self.wait_started > self.params['start_timeout']:
-            self.get_logger().warning(f'starting without {wanted} subscriber(s) on each of {WAITED_TOPICS}')
+            self.get_logger().warning(f'starting without the awaited subscribers (topic: count) {missing}')
             return True
         return False
 
@@ -171,7 +187,20 @@ class HsfmSimNode(EpisodeNode):
         log = self.get_logger().error if status is Status.DIVERGED else self.get_logger().info
         log(f'episode ended at t = {sim_time:.1f} s: {status.value}')
         if self.params['exit_at_episode_end']:
+            self.wait_for_acknowledgements()
             self.finished.set_result(1 if status is Status.DIVERGED else 0)
+
+    def wait_for_acknowledgements(self) -> None:
+        """Before exiting, wait (bounded) until every subscriber acknowledged the last tick.
+
+        Publishing is asynchronous: a process that exits right away can take its last samples with it. Fast DDS
+        readers acknowledge on the writer's periodic heartbeat (3 s), so this takes up to that long.
+        """
+        deadline = time.monotonic() + ACK_TIMEOUT_S
+        for publisher, _ in self.wanted_subscribers().values():
+            remaining = Duration(nanoseconds=max(int((deadline - time.monotonic()) * 1e9), 0))
+            if not publisher.wait_for_all_acked(remaining):
+                self.get_logger().warning(f'{publisher.topic_name}: not every subscriber acknowledged the last tick')
 
 
 def main(args: list[str] | None = None) -> int:

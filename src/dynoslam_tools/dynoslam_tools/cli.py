@@ -46,23 +46,40 @@ def _parameter_overrides(items: list[str]) -> dict[str, dict[str, str]]:
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
-    """Run the node graph on one scenario, optionally recording every topic."""
+    """Run the node graph (simulator and backend) on one scenario, optionally recording every topic."""
+    from dynoslam_sim.scenario import generate_scenario
     from dynoslam_tools.launcher import Launcher, ProcessSpec, node_command
 
     overrides = _parameter_overrides(args.param)
     run_name = args.name or f'dynoslam_{timestamp()}_seed{args.seed}'
-    sim_parameters: dict[str, object] = {'seed': args.seed, 'real_time_factor': args.rate}
     bag = args.bag_dir / run_name if args.record else None
     if bag is not None and bag.exists():
         raise SystemExit(f'error: {bag} exists already; choose another --name or --bag-dir')
-    if bag is not None:
-        sim_parameters['start_after_subscribers'] = 1  # the recorder
+    recorders, backends = int(bag is not None), int(not args.no_backend)
+    sim_parameters: dict[str, object] = {
+        'seed': args.seed,
+        'real_time_factor': args.rate,
+        'start_after_subscribers': recorders,  # every topic
+        'start_after_sensor_subscribers': recorders + backends,  # odom and detections
+    }
     sim_parameters.update(overrides.pop('hsfm_sim', {}))
-    if overrides:
-        raise SystemExit(f'error: unknown node(s) in overrides: {sorted(overrides)} (known: hsfm_sim)')
     specs = [
         ProcessSpec('hsfm_sim', node_command('dynoslam_sim.hsfm_sim_node', sim_parameters, False), ends_launch=True)
     ]
+    if backends:
+        count = int(sim_parameters.get('num_pedestrians', -1))
+        scenario = generate_scenario(int(sim_parameters['seed']), num_pedestrians=count if count >= 0 else None)
+        slam_parameters: dict[str, object] = {
+            'initial_pose': [float(v) for v in scenario.robot_start],  # the map frame is the simulator's
+            'publish_after_subscribers': recorders,
+            **overrides.pop('dynamic_slam', {}),
+        }
+        specs.append(
+            ProcessSpec('dynamic_slam', node_command('dynoslam_backend.dynamic_slam_node', slam_parameters, True))
+        )
+    if overrides:
+        known = ['hsfm_sim', 'dynamic_slam'] if backends else ['hsfm_sim']
+        raise SystemExit(f'error: unknown node(s) in overrides: {sorted(overrides)} (known: {", ".join(known)})')
     if bag is not None:
         specs.append(
             ProcessSpec(
@@ -123,14 +140,90 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
     return 0
 
 
-def _write_report(path: Path, title: str, report: dict[str, Any]) -> None:
-    """A Markdown page of one result, with the command and the machine that produced it."""
+def _map_with_progress(function: Callable[[int], dict[str, Any]], seeds: list[int], workers: int, label: str):
+    """``function`` over the seeds, in order, on ``workers`` processes, with a progress bar on stderr."""
+    from tqdm import tqdm
+
+    if workers <= 1:
+        return [function(seed) for seed in tqdm(seeds, desc=label, unit='episode')]
+    import multiprocessing
+
+    with multiprocessing.get_context('spawn').Pool(workers) as pool:
+        return list(tqdm(pool.imap(function, seeds), total=len(seeds), desc=label, unit='episode'))
+
+
+def _summary_rows(summary: dict[str, Any]) -> list[str]:
+    """Markdown rows ``| metric | mean | 95 % interval |`` of a summary's interval entries."""
+    rows = []
+    for key, value in summary.items():
+        if isinstance(value, dict) and 'mean' in value:
+            low, high = value['ci95']
+            rows.append(f'| {key} | {value["mean"]:.4f} | [{low:.4f}, {high:.4f}] |')
+        elif isinstance(value, dict) and 'median' in value:
+            rows.append(f'| {key} | median {value["median"]:.2f} | p95 {value["p95"]:.2f}, max {value["max"]:.2f} |')
+        elif isinstance(value, float):
+            rows.append(f'| {key} | {value:.4f} | |')
+        elif isinstance(value, list) and len(value) == 2 and all(isinstance(v, float) for v in value):
+            rows.append(f'| {key} | | [{value[0]:.4f}, {value[1]:.4f}] |')
+    return rows
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Backend accuracy, consistency, forecasts and timing over seeded episodes, in-process."""
+    from functools import partial
+
+    from dynoslam_backend.evaluation import EvaluationConfig, evaluate_episode, summarize
+    from dynoslam_backend.graph import BackendConfig, MotionPrior
+    from dynoslam_sim.sensors import SensorConfig
+
+    protocols = ('windowed', 'online') if args.protocol == 'both' else (args.protocol,)
+    config = EvaluationConfig(
+        backend=BackendConfig(motion_prior=MotionPrior(args.prior), window_steps=args.window, huber_k=args.huber),
+        sensors=SensorConfig(field_of_view=args.field_of_view, miss_probability=args.miss_probability),
+        num_pedestrians=args.pedestrians,
+        protocols=protocols,
+    )
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    results = _map_with_progress(partial(evaluate_episode, config=config), seeds, args.workers, 'evaluate')
+    summary = {'prior': args.prior, 'protocols': list(protocols), 'seeds': [seeds[0], seeds[-1]],
+               **summarize(results, config.backend), **_machine()}
+    table = '| metric | mean | 95 % interval |\n|---|---|---|\n' + '\n'.join(_summary_rows(summary))
+    print(table, file=sys.stderr if args.json else sys.stdout)
+    if args.write:
+        settings = {k: v for k, v in summary.items() if not isinstance(v, dict | list) or k in ('seeds', 'protocols')}
+        _write_report(args.write, f'Backend evaluation: prior {args.prior}, {args.episodes} episodes', settings,
+                      table)
+    if args.json:
+        _emit(summary, True)
+    return 0
+
+
+def cmd_bench_backend(args: argparse.Namespace) -> int:
+    """Per-update latency for several crowd sizes and memory over a long run."""
+    from dynoslam_backend.bench import run
+    from dynoslam_backend.graph import BackendConfig, MotionPrior
+
+    config = BackendConfig(motion_prior=MotionPrior(args.prior))
+    report: dict[str, Any] = {'benchmark': 'backend', 'prior': args.prior, 'seed': args.seed}
+    for count in args.pedestrians:
+        report[f'{count}_pedestrians'] = run(count, args.steps, args.seed, config)
+    report['long_run'] = {'pedestrians': 15, 'steps': args.long_steps,
+                          **run(15, args.long_steps, args.seed, config)}
+    report.update(_machine())
+    if args.write:
+        _write_report(args.write, 'Backend update latency and memory', report)
+    _emit(report, args.json)
+    return 0
+
+
+def _write_report(path: Path, title: str, report: dict[str, Any], table: str = '') -> None:
+    """A Markdown page of one result (settings as key/value rows, then ``table``), with its command."""
     path.parent.mkdir(parents=True, exist_ok=True)
     rows = '\n'.join(f'| {key} | {value} |' for key, value in report.items())
     command = ' '.join(['dynoslam', *sys.argv[1:]])
     path.write_text(
         f'# {title}\n\nWritten by `{command}` on {time.strftime("%Y-%m-%d %H:%M")}; do not edit by hand.\n\n'
-        f'| key | value |\n|---|---|\n{rows}\n'
+        f'| key | value |\n|---|---|\n{rows}\n' + (f'\n{table}\n' if table else '')
     )
 
 
@@ -162,6 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument('--seed', type=int, default=0, help='scenario seed (default 0)')
     launch.add_argument('--rate', type=float, default=1.0, help='real-time factor of the simulation (default 1)')
     launch.add_argument('--record', action='store_true', help='record every topic to an MCAP bag')
+    launch.add_argument('--no-backend', action='store_true', help='run the simulator without dynamic_slam')
     launch.add_argument('--bag-dir', type=Path, default=DEFAULT_BAG_DIR, help='where bags go (default bags/)')
     launch.add_argument('--log-dir', type=Path, default=Path('log'), help='where node logs go (default log/)')
     launch.add_argument('--name', help='name of the run: bag and log directory (default dynoslam_TIME_seedS)')
@@ -203,6 +297,29 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument('--seed', type=int, default=0)
     sim.add_argument('--write', type=Path, metavar='FILE.md', help='also write the result as a Markdown page')
     sim.add_argument('--json', action='store_true')
+    backend = bench_sub.add_parser('backend', help='backend update latency and memory')
+    backend.set_defaults(bench_handler=cmd_bench_backend)
+    backend.add_argument('--pedestrians', type=int, nargs='+', default=[1, 5, 15, 30, 60])
+    backend.add_argument('--steps', type=int, default=300, help='updates per crowd size')
+    backend.add_argument('--long-steps', type=int, default=6000, help='updates of the long run (6000 = 10 minutes)')
+    backend.add_argument('--prior', choices=['none', 'cvm'], default='cvm')
+    backend.add_argument('--seed', type=int, default=0)
+    backend.add_argument('--write', type=Path, metavar='FILE.md', help='also write the result as a Markdown page')
+    backend.add_argument('--json', action='store_true')
+
+    evaluate = command('evaluate', cmd_evaluate, 'evaluate the backend on seeded simulated episodes')
+    evaluate.add_argument('--episodes', type=int, default=100)
+    evaluate.add_argument('--seed', type=int, default=0, help='first episode seed (episodes use seed, seed+1, ...)')
+    evaluate.add_argument('--prior', choices=['none', 'cvm'], default='cvm', help='pedestrian motion prior')
+    evaluate.add_argument('--protocol', choices=['windowed', 'online', 'both'], default='both')
+    evaluate.add_argument('--window', type=int, default=20, help='window length in steps')
+    evaluate.add_argument('--huber', type=float, default=0.0, help='Huber threshold for detections (0: off)')
+    evaluate.add_argument('--pedestrians', type=int, help='fixed crowd size (default uniform 1..15)')
+    evaluate.add_argument('--field-of-view', type=float, default=6.283185307179586, help='sensor field of view [rad]')
+    evaluate.add_argument('--miss-probability', type=float, default=0.0)
+    evaluate.add_argument('--workers', type=int, default=1)
+    evaluate.add_argument('--write', type=Path, metavar='FILE.md', help='also write the result as a Markdown page')
+    evaluate.add_argument('--json', action='store_true')
     return parser
 
 

@@ -10,7 +10,8 @@ hsfm_sim:
     exit_at_episode_end: true    # end the process (and so the launch) when the episode ends
     autopilot: true              # go-to-goal controller drives the robot until the first cmd_vel arrives
     cmd_vel_timeout: 0.5         # [s] once commanded externally, stop if cmd_vel is older than this
-    start_after_subscribers: 0   # wait until every published topic has this many subscribers
+    start_after_subscribers: 0   # wait until every published topic has this many subscribers (e.g. the recorder) ...
+    start_after_sensor_subscribers: 0  # ... and odom and detections this many (e.g. recorder + backend: 2)
     start_timeout: 15.0          # [s wall] then start anyway, with a warning
     physics_dt: 0.01             # [s]
     steps_per_tick: 10           # control/sensing period = physics_dt * steps_per_tick

@@ -1,0 +1,21 @@
+# Defaults of the dynamic_slam node. Override any of them with `dynoslam launch -p dynamic_slam.NAME:=VALUE`
+# or a params file of your own. Names that map to BackendConfig fields keep the field's name.
+dynamic_slam:
+  ros__parameters:
+    window_steps: 20                 # sliding window of the smoother [steps]
+    motion_prior: cvm                # pedestrian motion prior: none | cvm
+    acceleration_std: 1.0            # [m/s^2] CVM white-noise acceleration
+    huber_k: 0.0                     # > 0: Huber-robust detections with this threshold [sigmas]
+    max_missed_steps: 5              # track a pedestrian through this many missed detections
+    initial_pose: [0.0, 0.0, 0.0]    # [m, m, rad] robot pose of the first step in map (the launcher sets the sim's)
+    initial_pose_std: [0.001, 0.001, 0.001]  # x, y [m], theta [rad]
+    fallback_odom_speed_std: 0.05    # [m/s] sigma of v when the odometry's twist covariance[0] is 0
+    fallback_odom_angular_speed_std: 0.05  # [rad/s] sigma of omega when twist covariance[35] is 0
+    min_track_detections: 2          # publish only pedestrians detected at least this often
+    forecast_horizon: 20             # CVM forecast on `predictions` [steps]
+    forecast_dt: 0.1                 # [s] between forecast steps
+    forecast_acceleration_density: 0.1  # [m^2/s^3] forecast white-noise acceleration q
+    odom_timeout: 0.3                # [s wall] detections wait this long for their odometry, then step without it
+    time_jump_reset: 1.0             # [s] a stamp this much older than the last step resets the graph (bag loop)
+    publish_after_subscribers: 0     # hold the outputs until each output topic has this many subscribers ...
+    publish_timeout: 15.0            # [s wall] ... or this long, then publish anyway (with a warning)

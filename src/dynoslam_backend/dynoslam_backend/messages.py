@@ -1,0 +1,168 @@
+"""Conversions between ROS messages and the backend core's inputs and estimates (no ROS graph needed)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from geometry_msgs.msg import Point, PoseWithCovarianceStamped, Quaternion, Vector3
+from nav_msgs.msg import Odometry
+from std_msgs.msg import ColorRGBA, Header
+from visualization_msgs.msg import Marker, MarkerArray
+
+from dynoslam_backend.forecast import Forecast
+from dynoslam_backend.graph import Track
+from dynoslam_backend.inputs import DetectionsInput, OdometryInput
+from dynoslam_backend.slam import PedestrianEstimate, StepEstimate
+from dynoslam_msgs.msg import AgentState, AgentStateArray, PedestrianPrediction, PredictionArray, RangeBearingArray
+from dynoslam_tools.ros_time import to_stamp
+
+MAP_FRAME = 'map'
+PREDICTION_MODEL = 'cvm'
+ROS_POSE_INDICES = (0, 1, 5)  # x, y, yaw in the 6x6 (x, y, z, roll, pitch, yaw) covariance
+ELLIPSE_SIGMAS = 2.0
+
+
+def _sigma(variance: float, fallback: float) -> float:
+    """Square root of a variance; ``fallback`` when it is 0 (unknown), NaN when it is negative."""
+    if variance == 0.0:
+        return fallback
+    return math.sqrt(variance) if variance > 0 else math.nan
+
+
+def odometry_input(message: Odometry, fallback_speed_std: float, fallback_angular_speed_std: float) -> OdometryInput:
+    """Measured (v, omega) with sigmas from the twist covariance (x and yaw diagonal entries)."""
+    twist, covariance = message.twist.twist, message.twist.covariance
+    return OdometryInput(
+        speed=twist.linear.x,
+        angular_speed=twist.angular.z,
+        speed_std=_sigma(covariance[0], fallback_speed_std),
+        angular_speed_std=_sigma(covariance[35], fallback_angular_speed_std),
+    )
+
+
+def detections_input(message: RangeBearingArray) -> DetectionsInput:
+    """One sweep as arrays (validation is the core's)."""
+    detections = message.detections
+    return DetectionsInput(
+        ids=np.array([d.id for d in detections], dtype=np.int64),
+        ranges=np.array([d.range for d in detections], dtype=float),
+        bearings=np.array([d.bearing for d in detections], dtype=float),
+        range_stds=np.array([d.range_std for d in detections], dtype=float),
+        bearing_stds=np.array([d.bearing_std for d in detections], dtype=float),
+    )
+
+
+def _header(time_ns: int) -> Header:
+    return Header(stamp=to_stamp(time_ns), frame_id=MAP_FRAME)
+
+
+def _yaw_quaternion(yaw: float) -> Quaternion:
+    return Quaternion(z=math.sin(0.5 * yaw), w=math.cos(0.5 * yaw))
+
+
+def map_frame_covariance(pose: np.ndarray, tangent_covariance: np.ndarray) -> np.ndarray:
+    """Pose2 covariance from tangent (robot-frame x, y; theta) to map-frame coordinates (x, y, yaw).
+
+    GTSAM perturbs a Pose2 on the right, p * Exp(xi), so xi's x, y are in the robot frame: to first order
+    the map-frame error is J xi with J = blockdiag(R(theta), 1), hence R Sxy R^T for the position block,
+    R Sxy,theta for the position-yaw cross terms and Stheta unchanged.
+    """
+    jacobian = np.eye(3)
+    cos, sin = math.cos(pose[2]), math.sin(pose[2])
+    jacobian[:2, :2] = [[cos, -sin], [sin, cos]]
+    return jacobian @ tangent_covariance @ jacobian.T
+
+
+def robot_pose_message(estimate: StepEstimate) -> PoseWithCovarianceStamped:
+    """The robot pose in map; the 6x6 covariance holds the x, y, yaw blocks (z, roll, pitch: 0, planar)."""
+    x, y, theta = (float(v) for v in estimate.robot_pose)
+    message = PoseWithCovarianceStamped(header=_header(estimate.time_ns))
+    message.pose.pose.position = Point(x=x, y=y)
+    message.pose.pose.orientation = _yaw_quaternion(theta)
+    planar = map_frame_covariance(estimate.robot_pose, estimate.robot_covariance)
+    covariance = np.zeros((6, 6))
+    covariance[np.ix_(ROS_POSE_INDICES, ROS_POSE_INDICES)] = planar
+    message.pose.covariance = covariance.ravel().tolist()
+    return message
+
+
+def confirmed_pedestrians(
+    estimate: StepEstimate, tracks: Mapping[int, Track], min_detections: int
+) -> list[PedestrianEstimate]:
+    """The pedestrians whose track has at least ``min_detections`` detections."""
+    return [
+        p for p in estimate.pedestrians if (track := tracks.get(p.pedestrian)) and track.detections >= min_detections
+    ]
+
+
+def _agent_state(pedestrian: PedestrianEstimate) -> AgentState:
+    velocity = np.zeros(2) if pedestrian.velocity is None else pedestrian.velocity
+    heading = math.atan2(velocity[1], velocity[0]) if pedestrian.velocity is not None else 0.0
+    return AgentState(
+        id=int(pedestrian.pedestrian),
+        position=Point(x=float(pedestrian.position[0]), y=float(pedestrian.position[1])),
+        velocity=Vector3(x=float(velocity[0]), y=float(velocity[1])),
+        heading=heading,
+        covariance=np.asarray(pedestrian.position_covariance, dtype=float).ravel().tolist(),
+    )
+
+
+def pedestrians_message(time_ns: int, pedestrians: Sequence[PedestrianEstimate]) -> AgentStateArray:
+    """Estimated pedestrians in map: position, velocity (0 if unknown), heading of the velocity, covariance."""
+    return AgentStateArray(header=_header(time_ns), agents=[_agent_state(p) for p in pedestrians])
+
+
+def predictions_message(time_ns: int, forecasts: Sequence[Forecast]) -> PredictionArray:
+    """CVM forecasts starting from the estimate at ``time_ns``."""
+    return PredictionArray(
+        header=_header(time_ns),
+        model=PREDICTION_MODEL,
+        predictions=[
+            PedestrianPrediction(
+                id=int(f.pedestrian),
+                dt=float(f.dt),
+                mean=[Point(x=float(x), y=float(y)) for x, y in f.means],
+                covariance=f.covariances.ravel().tolist(),
+            )
+            for f in forecasts
+        ],
+    )
+
+
+def _ellipse(header: Header, step: int, pedestrian: int, mean: np.ndarray, covariance: np.ndarray) -> Marker:
+    """A flat cylinder spanning the 2-sigma ellipse of one forecast step."""
+    eigenvalues, eigenvectors = np.linalg.eigh(covariance)  # ascending: the last is the major axis
+    major, minor = (2.0 * ELLIPSE_SIGMAS * math.sqrt(max(float(v), 0.0)) for v in eigenvalues[::-1])
+    marker = Marker(header=header, ns=f'ellipse_{step}', id=pedestrian, type=Marker.CYLINDER, action=Marker.ADD)
+    marker.pose.position = Point(x=float(mean[0]), y=float(mean[1]))
+    marker.pose.orientation = _yaw_quaternion(math.atan2(eigenvectors[1, -1], eigenvectors[0, -1]))
+    marker.scale = Vector3(x=major, y=minor, z=0.01)
+    marker.color = ColorRGBA(r=0.9, g=0.2, b=0.6, a=0.25)
+    return marker
+
+
+def _path(header: Header, forecast: Forecast) -> Marker:
+    marker = Marker(header=header, ns='paths', id=int(forecast.pedestrian), type=Marker.LINE_STRIP, action=Marker.ADD)
+    marker.pose.orientation.w = 1.0
+    marker.points = [Point(x=float(x), y=float(y)) for x, y in forecast.means]
+    marker.scale.x = 0.03
+    marker.color = ColorRGBA(r=0.9, g=0.2, b=0.6, a=0.9)
+    return marker
+
+
+def prediction_markers(time_ns: int, forecasts: Sequence[Forecast]) -> MarkerArray:
+    """Clear the previous markers, then per pedestrian its mean path and ellipses at T/4, T/2 and T."""
+    header = _header(time_ns)
+    markers = [Marker(header=header, action=Marker.DELETEALL)]
+    for forecast in forecasts:
+        markers.append(_path(header, forecast))
+        horizon = len(forecast.means)
+        for step in sorted({max(horizon // 4, 1), max(horizon // 2, 1), horizon}):
+            markers.append(
+                _ellipse(
+                    header, step, int(forecast.pedestrian), forecast.means[step - 1], forecast.covariances[step - 1]
+                )
+            )
+    return MarkerArray(markers=markers)

@@ -1,0 +1,41 @@
+"""`dynoslam launch`: simulator, backend and recorder as processes; the bag holds the core's estimate of each step."""
+
+from __future__ import annotations
+
+from cli_process import CliProcess
+from test_backend_node import ReferenceCore, assert_step_published, node_parameters
+from test_bag import bag_messages
+
+from dynoslam_sim.scenario import generate_scenario
+from dynoslam_tools.ros_time import from_stamp
+
+SEED = 3
+
+
+def test_recorded_estimates_are_the_core_run_on_the_recorded_sensing(ros_env, tmp_path) -> None:
+    launch = CliProcess(
+        [
+            'launch',
+            *('--seed', str(SEED), '--rate', '5', '--record', '-p', 'hsfm_sim.max_duration:=3.0'),
+            *('--bag-dir', str(tmp_path / 'bags'), '--log-dir', str(tmp_path / 'logs'), '--name', 'run'),
+        ],
+        ros_env,
+    )
+    assert launch.finish(timeout_s=120) == 0, launch.output()
+    recorded = bag_messages(tmp_path / 'bags' / 'run')
+    detections, poses, pedestrians = (
+        recorded['/detections'],
+        recorded['/slam/robot_pose'],
+        recorded['/slam/pedestrians'],
+    )
+    assert len(detections) == 31  # t = 0.0 ... 3.0
+    assert len(poses) == len(pedestrians) == len(recorded['/predictions']) == len(detections)  # no step lost
+
+    odometry = {from_stamp(m.header.stamp): m for m in recorded['/odom']}
+    start = generate_scenario(SEED).robot_start
+    reference = ReferenceCore(node_parameters(initial_pose=list(start)))
+    for sweep, pose, agents in zip(detections, poses, pedestrians, strict=True):
+        estimate, confirmed = reference.step(sweep, odometry.get(from_stamp(sweep.header.stamp)))
+        assert estimate.problems == []
+        assert_step_published(pose, agents, estimate, confirmed, atol=1e-6)
+    assert sum(len(m.agents) for m in pedestrians) > 0
