@@ -15,7 +15,7 @@ from rclpy.parameter import Parameter
 from visualization_msgs.msg import MarkerArray
 
 from dynoslam_backend import messages
-from dynoslam_backend.dynamic_slam_node import OUTPUT_QOS, SENSOR_QOS, DynamicSlamNode, backend_config
+from dynoslam_backend.dynamic_slam_node import OUTPUT_QOS, DynamicSlamNode, backend_config
 from dynoslam_backend.forecast import cvm_forecast
 from dynoslam_backend.inputs import StepInput
 from dynoslam_backend.slam import DynamicSlam, PedestrianEstimate, StepEstimate
@@ -25,6 +25,7 @@ from dynoslam_sim.controller import GoToGoalController
 from dynoslam_sim.scenario import generate_scenario
 from dynoslam_sim.simulation import Simulation, SimulationConfig
 from dynoslam_tools.parameters import load_defaults
+from dynoslam_tools.qos import SENSOR_QOS
 from dynoslam_tools.ros_time import from_stamp
 
 TICK_NS = 100_000_000

@@ -28,7 +28,6 @@ from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.publisher import Publisher
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from visualization_msgs.msg import MarkerArray
 
 from dynoslam_backend import messages
@@ -39,21 +38,11 @@ from dynoslam_backend.slam import DynamicSlam, PedestrianEstimate, StepEstimate
 from dynoslam_msgs.msg import AgentStateArray, PredictionArray, RangeBearingArray
 from dynoslam_tools.node_runner import run_node
 from dynoslam_tools.parameters import declare_defaults
+from dynoslam_tools.qos import SENSOR_QOS, reliable
 from dynoslam_tools.ros_time import from_stamp
 
-SENSOR_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=10,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
 OUTPUT_DEPTH = 100  # steps held back at start-up at most, and the outputs' history depth
-OUTPUT_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=OUTPUT_DEPTH,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
+OUTPUT_QOS = reliable(OUTPUT_DEPTH)
 MAX_BUFFERED = 100  # odometry and sweeps waiting to be paired
 CHECK_PERIOD_S = 0.05  # wall-clock period of the odometry-timeout and start-up checks
 WARN_PERIOD_S = 2.0

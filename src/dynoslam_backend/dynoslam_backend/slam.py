@@ -91,7 +91,7 @@ class DynamicSlam:
 
     def reset(self, initial_pose: tuple[float, float, float] | None = None) -> None:
         """Forget everything (for example when time jumps backwards); start again at ``initial_pose``."""
-        self.__init__(self.config, initial_pose or _pose_array(self.initial_pose))
+        self.__init__(self.config, _pose_array(self.initial_pose) if initial_pose is None else tuple(initial_pose))
 
     def update(self, step_input: StepInput, velocity_priors: Mapping[int, VelocityPrior] | None = None) -> StepEstimate:
         """Add one step of measurements and return the new filtered estimate.

@@ -10,7 +10,6 @@ from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry as OdometryMsg
 from rclpy.duration import Duration
 from rclpy.publisher import Publisher
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from visualization_msgs.msg import MarkerArray
 
@@ -23,13 +22,8 @@ from dynoslam_sim.sensors import Odometry, SensorConfig
 from dynoslam_sim.simulation import Simulation, SimulationConfig, Status
 from dynoslam_tools.node_runner import EpisodeNode, run_node
 from dynoslam_tools.parameters import declare_defaults
+from dynoslam_tools.qos import SENSOR_QOS
 
-SENSOR_QOS = QoSProfile(
-    history=HistoryPolicy.KEEP_LAST,
-    depth=10,
-    reliability=ReliabilityPolicy.RELIABLE,
-    durability=DurabilityPolicy.VOLATILE,
-)
 COMMAND_QOS = SENSOR_QOS
 ACK_TIMEOUT_S = 5.0  # [s wall] at episode end, for all topics together
 
