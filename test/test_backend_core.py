@@ -194,7 +194,7 @@ def test_bad_inputs_are_dropped_with_a_reason() -> None:
 def test_the_window_stays_bounded_and_retires_smoothed_steps() -> None:
     config = BackendConfig(window_steps=10, rebuild_period=10)
     data = synthetic(200, np.array([[1.0, 0.0], [0.0, -0.8]]), seed=2)
-    slam = DynamicSlam(config, tuple(data.robot[0]))
+    slam = DynamicSlam(config, tuple(data.robot[0]), keep_retired=True)
     retired, sizes = [], []
     for step in data.inputs:
         slam.update(step)

@@ -17,6 +17,7 @@ from visualization_msgs.msg import MarkerArray
 from dynoslam_backend import messages
 from dynoslam_backend.dynamic_slam_node import OUTPUT_QOS, DynamicSlamNode, backend_config
 from dynoslam_backend.forecast import cvm_forecast
+from dynoslam_backend.graph import BackendConfig
 from dynoslam_backend.inputs import StepInput
 from dynoslam_backend.slam import DynamicSlam, PedestrianEstimate, StepEstimate
 from dynoslam_msgs.msg import AgentStateArray, PredictionArray, RangeBearing, RangeBearingArray
@@ -292,3 +293,8 @@ def test_pose_covariance_is_rotated_into_the_map_frame_and_zero_sigmas_fall_back
     odometry.twist.covariance[35] = 0.04
     converted = messages.odometry_input(odometry, 0.3, 0.7)
     assert converted.speed_std == 0.3 and math.isclose(converted.angular_speed_std, 0.2)
+
+
+def test_node_defaults_are_the_core_defaults() -> None:
+    """The YAML of the node and BackendConfig must not drift apart (evaluation and node run the same graph)."""
+    assert backend_config(load_defaults('dynoslam_backend', 'dynamic_slam')) == BackendConfig()

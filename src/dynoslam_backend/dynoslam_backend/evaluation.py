@@ -149,7 +149,7 @@ def _future(recording: Recording, step: int, pedestrian: int, horizon: int) -> n
 def evaluate_online(recording: Recording, config: EvaluationConfig) -> dict[str, object]:
     """Filtered and smoothed accuracy, consistency (NEES), CVM forecasts and update latency."""
     backend = config.backend
-    slam = DynamicSlam(backend, recording.truth[0].robot_pose)
+    slam = DynamicSlam(backend, recording.truth[0].robot_pose, keep_retired=True)
     filtered, smoothed = _Pairs(), _Pairs()
     detected_at: list[set[int]] = []
     robot_nees, pedestrian_nees, latencies = [], [], []

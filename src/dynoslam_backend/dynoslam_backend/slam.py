@@ -66,8 +66,11 @@ def _pose_array(pose: gtsam.Pose2) -> np.ndarray:
 class DynamicSlam:
     """Robot and pedestrians in one sliding-window factor graph, updated once per sensor step."""
 
-    def __init__(self, config: BackendConfig, initial_pose: tuple[float, float, float]) -> None:
+    def __init__(
+        self, config: BackendConfig, initial_pose: tuple[float, float, float], keep_retired: bool = False
+    ) -> None:
         self.config = config
+        self.keep_retired = keep_retired  # collect the smoothed estimates of steps leaving the window
         self.initial_pose = gtsam.Pose2(*initial_pose)
         self.initial_covariance = np.diag(np.square(config.initial_pose_std))
         self.builder = GraphBuilder(config)
@@ -91,7 +94,8 @@ class DynamicSlam:
 
     def reset(self, initial_pose: tuple[float, float, float] | None = None) -> None:
         """Forget everything (for example when time jumps backwards); start again at ``initial_pose``."""
-        self.__init__(self.config, _pose_array(self.initial_pose) if initial_pose is None else tuple(initial_pose))
+        pose = _pose_array(self.initial_pose) if initial_pose is None else tuple(initial_pose)
+        self.__init__(self.config, pose, self.keep_retired)
 
     def update(self, step_input: StepInput, velocity_priors: Mapping[int, VelocityPrior] | None = None) -> StepEstimate:
         """Add one step of measurements and return the new filtered estimate.
@@ -158,8 +162,8 @@ class DynamicSlam:
         variables of ``first``, kept as linear factors (their linearisation point is fixed from then on).
         """
         everything = self.smoother.calculateEstimate()
-        for step in [s for s in self.keys_at if s < first]:
-            self.retired.append((step, *self._step_from(everything, step)))
+        if self.keep_retired:
+            self.retired += [(step, *self._step_from(everything, step)) for step in self.keys_at if step < first]
         removed = gtsam.NonlinearFactorGraph()
         removed.push_back(self.anchor)
         for step in [s for s in self.factors_at if s <= first]:
@@ -279,6 +283,9 @@ class DynamicSlam:
         return [(step, *self._step_from(everything, step)) for step in sorted(self.keys_at)]
 
     def pop_retired(self) -> list[tuple[int, np.ndarray, dict[int, np.ndarray]]]:
-        """Smoothed estimates of the steps that left the window since the last call (as in :meth:`window`)."""
+        """Smoothed estimates of the steps that left the window since the last call (as in :meth:`window`).
+
+        Only collected with ``keep_retired`` (the evaluation); a node running for hours keeps none.
+        """
         retired, self.retired = self.retired, []
         return retired

@@ -205,10 +205,10 @@ def cmd_bench_backend(args: argparse.Namespace) -> int:
 
     config = BackendConfig(motion_prior=MotionPrior(args.prior))
     report: dict[str, Any] = {'benchmark': 'backend', 'prior': args.prior, 'seed': args.seed}
+    # The long run first: memory freed by a larger crowd is not returned to the system and would hide growth.
+    report['long_run'] = {'pedestrians': 15, 'steps': args.long_steps, **run(15, args.long_steps, args.seed, config)}
     for count in args.pedestrians:
         report[f'{count}_pedestrians'] = run(count, args.steps, args.seed, config)
-    report['long_run'] = {'pedestrians': 15, 'steps': args.long_steps,
-                          **run(15, args.long_steps, args.seed, config)}
     report.update(_machine())
     if args.write:
         _write_report(args.write, 'Backend update latency and memory', report)

@@ -4,7 +4,7 @@ dynamic_slam:
   ros__parameters:
     window_steps: 20                 # sliding window of the smoother [steps]
     motion_prior: cvm                # pedestrian motion prior: none | cvm
-    acceleration_std: 1.0            # [m/s^2] CVM white-noise acceleration
+    acceleration_std: 1.5            # [m/s^2] CVM white-noise acceleration
     huber_k: 0.0                     # > 0: Huber-robust detections with this threshold [sigmas]
     max_missed_steps: 5              # track a pedestrian through this many missed detections
     initial_pose: [0.0, 0.0, 0.0]    # [m, m, rad] robot pose of the first step in map (the launcher sets the sim's)
@@ -14,7 +14,7 @@ dynamic_slam:
     min_track_detections: 2          # publish only pedestrians detected at least this often
     forecast_horizon: 20             # CVM forecast on `predictions` [steps]
     forecast_dt: 0.1                 # [s] between forecast steps
-    forecast_acceleration_density: 0.1  # [m^2/s^3] forecast white-noise acceleration q
+    forecast_acceleration_density: 0.3  # [m^2/s^3] forecast white-noise acceleration q
     odom_timeout: 0.3                # [s wall] detections wait this long for their odometry, then step without it
     time_jump_reset: 1.0             # [s] a stamp this much older than the last step resets the graph (bag loop)
     publish_after_subscribers: 0     # hold the outputs until each output topic has this many subscribers ...
