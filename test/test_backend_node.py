@@ -174,7 +174,8 @@ def assert_step_published(
 
 def assert_forecasts_published(predictions: PredictionArray, confirmed: list[PedestrianEstimate]) -> None:
     """20 SPD steps of 0.1 s per confirmed pedestrian with a velocity: the core's CVM forecast."""
-    expected = [cvm_forecast(p, 20, 0.1, 0.1, 0.1) for p in confirmed if p.velocity is not None]
+    density = BackendConfig().forecast_acceleration_density
+    expected = [cvm_forecast(p, 20, 0.1, density, 0.1) for p in confirmed if p.velocity is not None]
     assert [p.id for p in predictions.predictions] == [f.pedestrian for f in expected]
     for prediction, forecast in zip(predictions.predictions, expected, strict=True):
         assert len(prediction.mean) == 20 and math.isclose(prediction.dt, 0.1)
