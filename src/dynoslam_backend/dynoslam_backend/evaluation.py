@@ -284,7 +284,7 @@ def summarize(results: list[dict[str, object]], backend: BackendConfig) -> dict[
     for key in ('update_latencies_s', 'window_solve_s'):
         pooled = np.concatenate([np.asarray(r[key]) for r in results if key in r] or [np.zeros(0)])
         if len(pooled):
-            summary[key.replace('_s', '_ms')] = {
+            summary[key.removesuffix('_s') + '_ms'] = {
                 'median': float(np.median(pooled) * 1e3),
                 'p95': float(np.percentile(pooled, 95) * 1e3),
                 'max': float(pooled.max() * 1e3),
