@@ -273,3 +273,24 @@ def test_evaluation_of_one_short_episode() -> None:
     assert result['online_robot_rmse'] < 0.2
     assert 0.5 < result['online_pedestrian_nees'] < 5.0
     assert len(result['update_latencies_s']) == result['steps']
+
+
+def test_huber_detections_resist_an_outlier() -> None:
+    data = synthetic(40, np.array([[1.0, 0.0], [0.0, -0.8]]), seed=6)
+    corrupted = data.inputs[30].detections
+    ranges = corrupted.ranges.copy()
+    ranges[0] += 3.0  # one gross outlier on pedestrian 1
+    data.inputs[30] = StepInput(
+        data.inputs[30].time_ns,
+        data.inputs[30].odometry,
+        DetectionsInput(corrupted.ids, ranges, corrupted.bearings, corrupted.range_stds, corrupted.bearing_stds),
+    )
+
+    def error_at_outlier(config: BackendConfig) -> float:
+        estimate = run(data, config)[30]
+        position = next(p.position for p in estimate.pedestrians if p.pedestrian == 1)
+        return float(
+            np.linalg.norm(relative(estimate.robot_pose, position) - relative(data.robot[30], data.pedestrians[30][0]))
+        )
+
+    assert error_at_outlier(BackendConfig(huber_k=1.345)) < 0.5 * error_at_outlier(BackendConfig())

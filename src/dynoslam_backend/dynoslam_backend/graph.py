@@ -191,8 +191,7 @@ class GraphBuilder:
                     position_key(pedestrian, step - 1), current, velocity.mean, velocity.covariance, dt
                 )
             )
-            if not detected:
-                new.values.insert(current, last_position + velocity.mean * dt)
+            _set_prediction(new.values, current, last_position + velocity.mean * dt)
         if not detected:
             new.pedestrians.append(pedestrian)
         track.last_step = step
@@ -212,10 +211,9 @@ class GraphBuilder:
                     velocity_key(pedestrian, step - 1), velocity, self.config.acceleration_std * dt
                 )
             )
+            _set_prediction(new.values, current, last_position + last_velocity * dt)
         else:
             last_velocity = (new.values.atPoint2(current) - last_position) / dt
-        if not new.values.exists(current):
-            new.values.insert(current, last_position + last_velocity * dt)
         new.values.insert(velocity, last_velocity)
         new.factors.add(
             factors.kinematic_factor(
@@ -230,3 +228,15 @@ class GraphBuilder:
         last = previous.atPoint2(position_key(pedestrian, step - 1))
         mean = (last - previous.atPoint2(before)) / dt if previous.exists(before) else np.zeros(2)
         return VelocityPrior(mean, np.eye(2) * self.config.fallback_velocity_std**2)
+
+
+def _set_prediction(values: gtsam.Values, key: int, predicted: np.ndarray) -> None:
+    """Initialise a position at the motion prior's prediction, also when it is detected.
+
+    iSAM2 takes one Gauss-Newton step per update: initialised at its own detection, an outlier has no
+    residual at linearisation, and a robust (Huber) noise model could not down-weight it.
+    """
+    if values.exists(key):
+        values.update(key, predicted)
+    else:
+        values.insert(key, predicted)
