@@ -22,6 +22,7 @@ from typing import IO, Sequence
 from dynoslam_tools.ros_env import confine_to_localhost
 
 STOP_TIMEOUT_S = 10.0
+DRAIN_S = 2.0  # after the episode ends, time for the other nodes to process and deliver what is in flight
 
 
 @dataclass(frozen=True)
@@ -111,6 +112,8 @@ class Launcher:
                     code = child.process.returncode
                     failed |= code != 0 or not child.spec.ends_launch
                     self._say(f'{child.spec.name} exited with code {code}')
+                if not failed:  # the episode is over: let the rest of the graph finish its last steps
+                    self.stop_requested.wait(DRAIN_S)
                 break
             self.stop_requested.wait(0.1)
         failed |= not self.stop()
