@@ -38,7 +38,7 @@ from dynoslam_backend.slam import DynamicSlam, PedestrianEstimate, StepEstimate
 from dynoslam_msgs.msg import AgentStateArray, PredictionArray, RangeBearingArray
 from dynoslam_tools.node_runner import run_node
 from dynoslam_tools.parameters import declare_defaults
-from dynoslam_tools.qos import SENSOR_QOS, reliable
+from dynoslam_tools.qos import STEP_QOS, reliable
 from dynoslam_tools.ros_time import from_stamp
 
 OUTPUT_DEPTH = 100  # steps held back at start-up at most, and the outputs' history depth
@@ -102,8 +102,8 @@ class DynamicSlamNode(Node):
         self.pedestrians_pub = self.create_publisher(AgentStateArray, 'slam/pedestrians', OUTPUT_QOS)
         self.predictions_pub = self.create_publisher(PredictionArray, 'predictions', OUTPUT_QOS)
         self.markers_pub = self.create_publisher(MarkerArray, 'predictions/markers', OUTPUT_QOS)
-        self.create_subscription(Odometry, 'odom', self.on_odometry, SENSOR_QOS)
-        self.create_subscription(RangeBearingArray, 'detections', self.on_detections, SENSOR_QOS)
+        self.create_subscription(Odometry, 'odom', self.on_odometry, STEP_QOS)
+        self.create_subscription(RangeBearingArray, 'detections', self.on_detections, STEP_QOS)
         self.create_timer(CHECK_PERIOD_S, self.on_check, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(
             f'initial pose {self.initial_pose}, motion prior {p["motion_prior"]}, window {p["window_steps"]} steps'

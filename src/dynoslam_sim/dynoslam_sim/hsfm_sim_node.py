@@ -22,7 +22,7 @@ from dynoslam_sim.sensors import Odometry, SensorConfig
 from dynoslam_sim.simulation import Simulation, SimulationConfig, Status
 from dynoslam_tools.node_runner import EpisodeNode, run_node
 from dynoslam_tools.parameters import declare_defaults
-from dynoslam_tools.qos import SENSOR_QOS
+from dynoslam_tools.qos import SENSOR_QOS, STEP_QOS
 
 COMMAND_QOS = SENSOR_QOS
 ACK_TIMEOUT_S = 5.0  # [s wall] at episode end, for all topics together
@@ -68,9 +68,9 @@ class HsfmSimNode(EpisodeNode):
         self.wait_started = time.monotonic()
 
         self.clock_pub = self.create_publisher(Clock, 'clock', SENSOR_QOS)
-        self.odom_pub = self.create_publisher(OdometryMsg, 'odom', SENSOR_QOS)
-        self.detections_pub = self.create_publisher(RangeBearingArray, 'detections', SENSOR_QOS)
-        self.truth_pub = self.create_publisher(AgentStateArray, 'ground_truth', SENSOR_QOS)
+        self.odom_pub = self.create_publisher(OdometryMsg, 'odom', STEP_QOS)
+        self.detections_pub = self.create_publisher(RangeBearingArray, 'detections', STEP_QOS)
+        self.truth_pub = self.create_publisher(AgentStateArray, 'ground_truth', STEP_QOS)
         self.markers_pub = self.create_publisher(MarkerArray, 'sim/markers', SENSOR_QOS)
         self.create_subscription(Twist, 'cmd_vel', self.on_cmd_vel, COMMAND_QOS)
         period = self.sim.tick_period_ns * 1e-9 / p['real_time_factor']

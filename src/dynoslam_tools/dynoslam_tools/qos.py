@@ -15,3 +15,8 @@ def reliable(depth: int) -> QoSProfile:
 
 SENSOR_QOS = reliable(10)
 """Sensor streams and commands at 10 Hz: clock, odom, detections, ground_truth, markers, cmd_vel."""
+
+STEP_QOS = reliable(100)
+"""Streams whose every step counts (odom, detections, ground_truth; on both ends): 100 messages (10 s at 10 Hz)
+of slack before a slow reader loses the oldest, where a depth of 10 lost steps of a 5x faster-than-real-time
+run on a busy machine."""
