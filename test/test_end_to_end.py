@@ -29,7 +29,9 @@ def test_recorded_estimates_are_the_core_run_on_the_recorded_sensing(ros_env, tm
         recorded['/slam/pedestrians'],
     )
     assert len(detections) == 31  # t = 0.0 ... 3.0
-    assert len(poses) == len(pedestrians) == len(recorded['/predictions']) == len(detections)  # no step lost
+    stamps = lambda topic: [from_stamp(m.header.stamp) for m in recorded[topic]]  # noqa: E731
+    assert stamps('/predictions') == stamps('/slam/robot_pose') == stamps('/detections')  # no step lost
+    assert len(poses) == len(pedestrians) == len(detections)
 
     odometry = {from_stamp(m.header.stamp): m for m in recorded['/odom']}
     start = generate_scenario(SEED).robot_start
