@@ -216,6 +216,43 @@ def cmd_bench_backend(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_closed_loop(args: argparse.Namespace) -> int:
+    """Simulator, perception, forecasts and MPC in closed loop over seeded episodes, in-process."""
+    from functools import partial
+
+    from dynoslam_planner.closed_loop import ClosedLoopConfig, run_episode, summarize
+
+    config = ClosedLoopConfig(perception=args.perception, predictor=args.predictor)
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    results = _map_with_progress(partial(run_episode, config=config), seeds, args.workers, 'closed-loop')
+    summary = {'perception': args.perception, 'predictor': args.predictor, 'seeds': [seeds[0], seeds[-1]],
+               **summarize(results), **_machine()}
+    table = '| metric | mean | 95 % interval |\n|---|---|---|\n' + '\n'.join(_summary_rows(summary))
+    print(table, file=sys.stderr if args.json else sys.stdout)
+    if args.write:
+        settings = {k: v for k, v in summary.items() if not isinstance(v, dict)}
+        _write_report(args.write, f'Closed loop: {args.perception} perception, {args.predictor} forecasts, '
+                      f'{args.episodes} episodes', settings, table)
+    if args.json:
+        _emit(summary, True)
+    return 0
+
+
+def cmd_bench_planner(args: argparse.Namespace) -> int:
+    """MPC solve latency for several crowd sizes."""
+    from dynoslam_planner.bench import run
+    from dynoslam_planner.mpc import PlannerConfig
+
+    report: dict[str, Any] = {'benchmark': 'planner', 'seed': args.seed, 'solves': args.solves}
+    for count in args.pedestrians:
+        report[f'{count}_pedestrians'] = run(count, args.solves, args.seed, PlannerConfig())
+    report.update(_machine())
+    if args.write:
+        _write_report(args.write, 'MPC solve latency', report)
+    _emit(report, args.json)
+    return 0
+
+
 def _write_report(path: Path, title: str, report: dict[str, Any], table: str = '') -> None:
     """A Markdown page of one result (settings as key/value rows, then ``table``), with its command."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -306,6 +343,23 @@ def build_parser() -> argparse.ArgumentParser:
     backend.add_argument('--seed', type=int, default=0)
     backend.add_argument('--write', type=Path, metavar='FILE.md', help='also write the result as a Markdown page')
     backend.add_argument('--json', action='store_true')
+
+    planner = bench_sub.add_parser('planner', help='MPC solve latency')
+    planner.set_defaults(bench_handler=cmd_bench_planner)
+    planner.add_argument('--pedestrians', type=int, nargs='+', default=[0, 5, 15, 30])
+    planner.add_argument('--solves', type=int, default=300, help='solves per crowd size')
+    planner.add_argument('--seed', type=int, default=0)
+    planner.add_argument('--write', type=Path, metavar='FILE.md', help='also write the result as a Markdown page')
+    planner.add_argument('--json', action='store_true')
+
+    closed = command('closed-loop', cmd_closed_loop, 'navigate seeded episodes in closed loop with the MPC')
+    closed.add_argument('--episodes', type=int, default=200)
+    closed.add_argument('--seed', type=int, default=0, help='first episode seed (episodes use seed, seed+1, ...)')
+    closed.add_argument('--perception', choices=['ground_truth', 'slam'], default='slam')
+    closed.add_argument('--predictor', choices=['none', 'cvm'], default='cvm')
+    closed.add_argument('--workers', type=int, default=1)
+    closed.add_argument('--write', type=Path, metavar='FILE.md', help='also write the result as a Markdown page')
+    closed.add_argument('--json', action='store_true')
 
     evaluate = command('evaluate', cmd_evaluate, 'evaluate the backend on seeded simulated episodes')
     evaluate.add_argument('--episodes', type=int, default=100)

@@ -1,0 +1,152 @@
+"""Closed-loop evaluation: simulator, perception (ground truth or the SLAM backend), forecasts and the MPC.
+
+Everything runs in-process on seeded episodes of the reference scenario. Perception ``ground_truth`` feeds
+the planner the true robot pose and the true states of the pedestrians within sensor range; ``slam`` feeds
+it the backend's filtered estimates. Forecasts: ``none`` holds every pedestrian where it is now (with its
+position covariance); ``cvm`` is the backend's constant-velocity forecast with propagated covariance.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dynoslam_backend.evaluation import detections_input
+from dynoslam_backend.forecast import cvm_forecast
+from dynoslam_backend.graph import BackendConfig
+from dynoslam_backend.inputs import OdometryInput, StepInput
+from dynoslam_backend.slam import DynamicSlam, PedestrianEstimate
+from dynoslam_planner.mpc import MpcPlanner, Obstacle, PlannerConfig
+from dynoslam_sim.scenario import generate_scenario
+from dynoslam_sim.simulation import GroundTruth, Simulation, SimulationConfig, Status
+from dynoslam_tools import metrics
+
+PERCEPTIONS = ('ground_truth', 'slam')
+PREDICTORS = ('none', 'cvm')
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    """What perceives, what forecasts, and the thresholds of the outcome."""
+
+    perception: str = 'slam'
+    predictor: str = 'cvm'
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    backend: BackendConfig = field(default_factory=BackendConfig)
+    max_duration: float = 25.0  # [s]
+    collision_distance: float = 0.65  # centre distance, robot + pedestrian radii [m]
+    near_miss_distance: float = 0.8  # [m]
+    sensor_range: float = 10.0  # ground-truth perception sees what the sensor would [m]
+
+    def __post_init__(self) -> None:
+        if self.perception not in PERCEPTIONS or self.predictor not in PREDICTORS:
+            raise ValueError(f'perception must be one of {PERCEPTIONS}, predictor one of {PREDICTORS}')
+
+
+def _true_pedestrians(truth: GroundTruth, sensor_range: float) -> list[PedestrianEstimate]:
+    """Pedestrians within range as exact estimates (zero covariance)."""
+    robot = np.array(truth.robot_pose[:2])
+    zero = np.zeros((2, 2))
+    return [
+        PedestrianEstimate(int(i), p.copy(), zero, v.copy(), zero, zero, True)
+        for i, p, v in zip(truth.ids, truth.positions, truth.velocities, strict=True)
+        if np.hypot(*(p - robot)) <= sensor_range
+    ]
+
+
+def _obstacles(pedestrians: list[PedestrianEstimate], config: ClosedLoopConfig, dt: float) -> list[Obstacle]:
+    """Forecast of every pedestrian over the planner's horizon."""
+    horizon = config.planner.horizon
+    obstacles = []
+    for pedestrian in pedestrians:
+        forecast = None
+        if config.predictor == 'cvm':
+            forecast = cvm_forecast(pedestrian, horizon, dt, config.backend.forecast_acceleration_density, dt)
+        if forecast is not None:
+            obstacles.append(Obstacle(forecast.means, forecast.covariances))
+        else:  # no forecast (or no velocity yet): where it is now
+            obstacles.append(
+                Obstacle(
+                    np.tile(pedestrian.position, (horizon, 1)), np.tile(pedestrian.position_covariance, (horizon, 1, 1))
+                )
+            )
+    return obstacles
+
+
+def run_episode(seed: int, config: ClosedLoopConfig) -> dict[str, object]:
+    """One seeded episode in closed loop; outcome, distances and planner timing."""
+    scenario = generate_scenario(seed)
+    sim = Simulation(scenario, SimulationConfig(max_duration=config.max_duration))
+    planner = MpcPlanner(config.planner)
+    slam = DynamicSlam(config.backend, scenario.robot_start) if config.perception == 'slam' else None
+    dt = sim.tick_period_ns * 1e-9
+    observation, odometry = sim.observe(), None
+    command = (0.0, 0.0)
+    distances, solve_times, fallbacks, path = [], [], 0, [np.array(scenario.robot_start[:2])]
+    while True:
+        truth = observation.ground_truth
+        distances.append(_closest(truth))
+        if sim.status is not Status.RUNNING:
+            break
+        if slam is None:
+            pose, pedestrians = np.array(truth.robot_pose), _true_pedestrians(truth, config.sensor_range)
+        else:
+            measured = (
+                None
+                if odometry is None
+                else OdometryInput(
+                    odometry.speed, odometry.angular_speed, odometry.speed_std, odometry.angular_speed_std
+                )
+            )
+            estimate = slam.update(StepInput(observation.time_ns, measured, detections_input(observation.detections)))
+            pose, pedestrians = estimate.robot_pose, [p for p in estimate.pedestrians if p.detected]
+        plan = planner.plan(pose, scenario.robot_goal, _obstacles(pedestrians, config, dt), command)
+        solve_times.append(plan.solve_time_s)
+        fallbacks += plan.status != 'optimal'
+        command = (plan.speed, plan.angular_speed)
+        odometry = sim.advance(*command)
+        observation = sim.observe()
+        path.append(np.array(observation.ground_truth.robot_pose[:2]))
+    minimum = float(np.min(distances)) if distances else float('inf')
+    success = sim.status is Status.GOAL_REACHED
+    return {
+        'seed': seed,
+        'pedestrians': scenario.num_pedestrians,
+        'success': float(success),
+        'collision': float(minimum < config.collision_distance),
+        'near_miss': float(minimum < config.near_miss_distance),
+        'min_distance': minimum,
+        'time_to_goal': sim.time_ns * 1e-9 if success else float('nan'),
+        'path_length': float(np.sum(np.linalg.norm(np.diff(np.array(path), axis=0), axis=1))),
+        'fallbacks': float(fallbacks),
+        'status': sim.status.value,
+        'solve_times_s': solve_times,
+    }
+
+
+def _closest(truth: GroundTruth) -> float:
+    if len(truth.positions) == 0:
+        return float('inf')
+    return float(np.min(np.hypot(*(truth.positions - np.array(truth.robot_pose[:2])).T)))
+
+
+def summarize(results: list[dict[str, object]]) -> dict[str, object]:
+    """Rates over episodes, distance statistics and pooled planner latency."""
+    summary: dict[str, object] = {'episodes': len(results)}
+    for key in ('success', 'collision', 'near_miss', 'time_to_goal', 'path_length', 'fallbacks'):
+        mean, low, high = metrics.mean_confidence_interval([float(r[key]) for r in results])
+        summary[key] = {'mean': mean, 'ci95': [low, high]}
+    minimum = np.array([float(r['min_distance']) for r in results])
+    finite = minimum[np.isfinite(minimum)]
+    summary['min_distance_median'] = float(np.median(finite)) if len(finite) else float('nan')
+    summary['min_distance_worst'] = float(finite.min()) if len(finite) else float('nan')
+    summary['failed_seeds'] = [int(r['seed']) for r in results if not r['success']]
+    summary['collision_seeds'] = [int(r['seed']) for r in results if r['collision']]
+    solve = np.concatenate([np.asarray(r['solve_times_s']) for r in results]) * 1e3
+    summary['planner_solve_ms'] = {
+        'median': float(np.median(solve)),
+        'p95': float(np.percentile(solve, 95)),
+        'max': float(solve.max()),
+    }
+    return summary
