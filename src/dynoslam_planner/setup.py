@@ -17,5 +17,10 @@ setup(
     maintainer_email='maintainers@dynoslam.org',
     description='CasADi model-predictive planner that avoids predicted pedestrian distributions.',
     license='Apache-2.0',
-    entry_points={'console_scripts': []},
+    entry_points={
+        'console_scripts': [
+            'mpc_planner = dynoslam_planner.mpc_planner_node:main',
+            'custom_planner_example = dynoslam_planner.custom_planner_example:main',
+        ]
+    },
 )

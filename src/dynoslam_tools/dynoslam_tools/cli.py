@@ -46,7 +46,7 @@ def _parameter_overrides(items: list[str]) -> dict[str, dict[str, str]]:
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
-    """Run the node graph (simulator and backend) on one scenario, optionally recording every topic."""
+    """Run the node graph (simulator, backend, planner) on one scenario, optionally recording every topic."""
     from dynoslam_sim.scenario import generate_scenario
     from dynoslam_tools.launcher import Launcher, ProcessSpec, node_command
 
@@ -77,8 +77,17 @@ def cmd_launch(args: argparse.Namespace) -> int:
         specs.append(
             ProcessSpec('dynamic_slam', node_command('dynoslam_backend.dynamic_slam_node', slam_parameters, True))
         )
+        if not args.no_planner:  # its first cmd_vel switches the simulator's autopilot off
+            planner_parameters: dict[str, object] = {
+                'goal': [float(v) for v in scenario.robot_goal],
+                **overrides.pop('mpc_planner', {}),
+            }
+            specs.append(
+                ProcessSpec('mpc_planner', node_command('dynoslam_planner.mpc_planner_node', planner_parameters, True))
+            )
     if overrides:
         known = ['hsfm_sim', 'dynamic_slam'] if backends else ['hsfm_sim']
+        known += ['mpc_planner'] if backends and not args.no_planner else []
         raise SystemExit(f'error: unknown node(s) in overrides: {sorted(overrides)} (known: {", ".join(known)})')
     if bag is not None:
         specs.append(
@@ -293,6 +302,9 @@ def build_parser() -> argparse.ArgumentParser:
     launch.add_argument('--rate', type=float, default=1.0, help='real-time factor of the simulation (default 1)')
     launch.add_argument('--record', action='store_true', help='record every topic to an MCAP bag')
     launch.add_argument('--no-backend', action='store_true', help='run the simulator without dynamic_slam')
+    launch.add_argument(
+        '--no-planner', action='store_true', help='run without mpc_planner (the simulator autopilot drives)'
+    )
     launch.add_argument('--bag-dir', type=Path, default=DEFAULT_BAG_DIR, help='where bags go (default bags/)')
     launch.add_argument('--log-dir', type=Path, default=Path('log'), help='where node logs go (default log/)')
     launch.add_argument('--name', help='name of the run: bag and log directory (default dynoslam_TIME_seedS)')

@@ -1,0 +1,10 @@
+# Defaults of the mpc_planner node (the single source; `dynoslam launch` overrides goal with the scenario's).
+mpc_planner:
+  ros__parameters:
+    goal: [0.0, 0.0]          # [m] map-frame goal (x, y)
+    rate: 10.0                # [Hz] cmd_vel rate, on the node clock (sim time under the launcher)
+    prediction_timeout: 0.5   # [s] predictions older than this (header stamp vs node clock) are unknown: stop
+    pose_timeout: 0.5         # [s] no slam/robot_pose this recent: stop
+    goal_radius: 0.3          # [m] within it the robot stops (zero cmd_vel)
+    max_speed: 1.8            # [m/s] PlannerConfig.max_speed
+    confidence: 0.95          # PlannerConfig.confidence: probability mass of each prediction kept clear

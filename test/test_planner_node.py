@@ -1,0 +1,153 @@
+"""The mpc_planner node in-process: it publishes the core's command on fresh inputs and stops on stale or bad ones;
+the custom-planner template stops for a pedestrian ahead."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import Point, PoseWithCovarianceStamped, Twist
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from dynoslam_msgs.msg import PedestrianPrediction, PredictionArray
+from dynoslam_planner.custom_planner_example import SPEED, CustomPlannerExample
+from dynoslam_planner.mpc import MpcPlanner, Obstacle
+from dynoslam_planner.mpc_planner_node import MpcPlannerNode, planner_config
+from dynoslam_tools.qos import SENSOR_QOS, STEP_QOS
+from dynoslam_tools.ros_time import to_stamp
+
+GOAL = (5.0, 0.0)
+HORIZON, DT = 20, 0.1
+
+
+def pose_message(stamp, x: float = 0.0, y: float = 0.0) -> PoseWithCovarianceStamped:
+    message = PoseWithCovarianceStamped()
+    message.header.stamp, message.header.frame_id = stamp, 'map'
+    message.pose.pose.position.x, message.pose.pose.position.y = x, y
+    message.pose.pose.orientation.w = 1.0
+    return message
+
+
+def standing(id_: int, x: float, y: float, variance: float = 0.05, steps: int = HORIZON) -> PedestrianPrediction:
+    """A pedestrian predicted to stand at (x, y)."""
+    return PedestrianPrediction(
+        id=id_, dt=DT, mean=[Point(x=x, y=y) for _ in range(steps)], covariance=[variance, 0.0, 0.0, variance] * steps
+    )
+
+
+def predictions_message(stamp, *predictions: PedestrianPrediction) -> PredictionArray:
+    message = PredictionArray(model='cvm', predictions=list(predictions))
+    message.header.stamp, message.header.frame_id = stamp, 'map'
+    return message
+
+
+class Probe(Node):
+    """Publishes the planner's inputs, records its cmd_vel."""
+
+    def __init__(self, context) -> None:
+        super().__init__('probe', context=context)
+        self.pose_pub = self.create_publisher(PoseWithCovarianceStamped, 'slam/robot_pose', STEP_QOS)
+        self.predictions_pub = self.create_publisher(PredictionArray, 'predictions', STEP_QOS)
+        self.commands: list[tuple[float, float]] = []
+        self.create_subscription(
+            Twist, 'cmd_vel', lambda m: self.commands.append((m.linear.x, m.angular.z)), SENSOR_QOS
+        )
+
+    def send(self, node: Node, *predictions: PedestrianPrediction, age_s: float = 0.0, x: float = 0.0) -> None:
+        """Pose and predictions stamped ``age_s`` before the node's clock."""
+        stamp = to_stamp(node.get_clock().now().nanoseconds - int(age_s * 1e9))
+        self.pose_pub.publish(pose_message(stamp, x))
+        self.predictions_pub.publish(predictions_message(stamp, *predictions))
+
+
+@pytest.fixture
+def graph(ros_context, spin_until):
+    """``make(**overrides)``: a planner node (goal GOAL, lenient timeouts unless overridden) and a probe."""
+    made: list[Node] = []
+
+    def make(**overrides: object) -> tuple[MpcPlannerNode, Probe]:
+        values = {'goal': list(GOAL), 'pose_timeout': 5.0, 'prediction_timeout': 5.0, **overrides}
+        planner = MpcPlannerNode(
+            context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in values.items()]
+        )
+        probe = Probe(ros_context)
+        made.extend([planner, probe])
+        assert spin_until(
+            [planner, probe],
+            lambda: planner.count_subscribers('cmd_vel') > 0 and probe.count_subscribers('predictions') > 0,
+            10.0,
+        )
+        return planner, probe
+
+    yield make
+    for node in made:
+        node.destroy_node()
+
+
+def first_planned(probe: Probe) -> tuple[float, float] | None:
+    """The first non-zero command (the zeros before it are the no-input fallbacks)."""
+    return next((c for c in probe.commands if c != (0.0, 0.0)), None)
+
+
+def test_free_space_drives_towards_the_goal(graph, spin_until) -> None:
+    planner, probe = graph()
+    probe.send(planner)
+    assert spin_until([], lambda: first_planned(probe) is not None, 20.0)
+    speed, angular_speed = first_planned(probe)
+    assert all(math.isfinite(v) for c in probe.commands for v in c)
+    assert speed > 0.0 and abs(angular_speed) < 0.1
+
+
+def test_pedestrian_ahead_gives_the_cores_first_plan(graph, spin_until) -> None:
+    planner, probe = graph()
+    pedestrian = standing(7, 1.5, 0.0)
+    probe.send(planner, pedestrian)
+    assert spin_until([], lambda: first_planned(probe) is not None, 20.0)
+    command = first_planned(probe)
+
+    obstacle = Obstacle(np.tile([1.5, 0.0], (HORIZON, 1)), np.tile(np.eye(2) * 0.05, (HORIZON, 1, 1)))
+    reference = MpcPlanner(planner_config(planner.params)).plan((0.0, 0.0, 0.0), GOAL, [obstacle], (0.0, 0.0))
+    assert command == pytest.approx((reference.speed, reference.angular_speed), abs=1e-6)
+    free = MpcPlanner(planner_config(planner.params)).plan((0.0, 0.0, 0.0), GOAL, [], (0.0, 0.0))
+    assert abs(command[1] - free.angular_speed) > 1e-3 or command[0] < free.speed - 1e-3  # turns or slows
+
+
+def test_stale_predictions_stop_the_robot(graph, spin_until) -> None:
+    planner, probe = graph(prediction_timeout=0.5)
+    probe.send(planner, age_s=2.0)
+    assert spin_until([], lambda: planner.obstacles is not None and len(probe.commands) >= 3, 20.0)
+    assert planner.last_plan is None  # never planned
+    assert set(probe.commands) == {(0.0, 0.0)}
+
+
+def test_short_and_nan_predictions_publish_no_nan(graph, spin_until) -> None:
+    planner, probe = graph()
+    bad = standing(1, 1.5, 0.0)
+    bad.mean[3].x = math.nan
+    short = standing(2, 3.0, 2.0, steps=5)  # padded to the horizon
+    probe.send(planner, bad, short)
+    assert spin_until([], lambda: planner.last_plan is not None and first_planned(probe) is not None, 20.0)
+    assert len(planner.obstacles) == 1 and planner.obstacles[0].means.shape == (HORIZON, 2)
+    assert all(math.isfinite(v) for c in probe.commands for v in c)
+
+
+def test_custom_planner_example_stops_for_a_pedestrian_ahead(ros_context, spin_until) -> None:
+    example, probe = CustomPlannerExample(context=ros_context), Probe(ros_context)
+    try:
+        assert spin_until(
+            [example, probe],
+            lambda: example.count_subscribers('cmd_vel') > 0 and probe.count_subscribers('predictions') > 0,
+            10.0,
+        )
+        probe.pose_pub.publish(pose_message(example.get_clock().now().to_msg()))
+        assert spin_until([], lambda: example.robot_xy is not None)
+        probe.predictions_pub.publish(predictions_message(example.get_clock().now().to_msg(), standing(1, 5.0, 0.0)))
+        assert spin_until([], lambda: len(probe.commands) == 1)
+        probe.predictions_pub.publish(predictions_message(example.get_clock().now().to_msg(), standing(1, 1.2, 0.0)))
+        assert spin_until([], lambda: len(probe.commands) == 2)
+        assert probe.commands == [(SPEED, 0.0), (0.0, 0.0)]
+    finally:
+        example.destroy_node()
+        probe.destroy_node()
