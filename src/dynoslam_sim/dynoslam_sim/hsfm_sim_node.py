@@ -8,7 +8,6 @@ from typing import Any
 
 from geometry_msgs.msg import Twist
 from nav_msgs.msg import Odometry as OdometryMsg
-from rclpy.duration import Duration
 from rclpy.publisher import Publisher
 from rosgraph_msgs.msg import Clock
 from visualization_msgs.msg import MarkerArray
@@ -20,7 +19,7 @@ from dynoslam_sim.hsfm import HSFMParams
 from dynoslam_sim.scenario import generate_scenario
 from dynoslam_sim.sensors import Odometry, SensorConfig
 from dynoslam_sim.simulation import Simulation, SimulationConfig, Status
-from dynoslam_tools.node_runner import EpisodeNode, run_node
+from dynoslam_tools.node_runner import EpisodeNode, run_node, unacknowledged
 from dynoslam_tools.parameters import declare_defaults
 from dynoslam_tools.qos import SENSOR_QOS, STEP_QOS
 
@@ -181,20 +180,10 @@ class HsfmSimNode(EpisodeNode):
         log = self.get_logger().error if status is Status.DIVERGED else self.get_logger().info
         log(f'episode ended at t = {sim_time:.1f} s: {status.value}')
         if self.params['exit_at_episode_end']:
-            self.wait_for_acknowledgements()
+            publishers = [publisher for publisher, _ in self.wanted_subscribers().values()]
+            for topic in unacknowledged(publishers, ACK_TIMEOUT_S):
+                self.get_logger().warning(f'{topic}: not every subscriber acknowledged the last tick')
             self.finished.set_result(1 if status is Status.DIVERGED else 0)
-
-    def wait_for_acknowledgements(self) -> None:
-        """Before exiting, wait (bounded) until every subscriber acknowledged the last tick.
-
-        Publishing is asynchronous: a process that exits right away can take its last samples with it. Fast DDS
-        readers acknowledge on the writer's periodic heartbeat (3 s), so this takes up to that long.
-        """
-        deadline = time.monotonic() + ACK_TIMEOUT_S
-        for publisher, _ in self.wanted_subscribers().values():
-            remaining = Duration(nanoseconds=max(int((deadline - time.monotonic()) * 1e9), 0))
-            if not publisher.wait_for_all_acked(remaining):
-                self.get_logger().warning(f'{publisher.topic_name}: not every subscriber acknowledged the last tick')
 
 
 def main(args: list[str] | None = None) -> int:

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import signal
-from typing import Any, Callable, Sequence
+import time
+from typing import Any, Callable, Iterable, Sequence
 
 import rclpy
 from rclpy._rclpy_pybind11 import RCLError
+from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
+from rclpy.publisher import Publisher
 from rclpy.task import Future
 
 from dynoslam_tools.ros_env import confine_to_localhost
@@ -20,6 +23,22 @@ class EpisodeNode(Node):
     def __init__(self, name: str, **node_options: Any) -> None:
         super().__init__(name, **node_options)
         self.finished = Future()
+
+
+def unacknowledged(publishers: Iterable[Publisher], timeout_s: float) -> list[str]:
+    """Wait (at most ``timeout_s`` in all) until every subscriber acknowledged every publisher's samples.
+
+    Publishing is asynchronous: a process that exits right after its last message can take unsent samples
+    with it. Fast DDS readers acknowledge on the writer's periodic heartbeat (3 s), so this can take that
+    long. Returns the topics still not acknowledged.
+    """
+    deadline = time.monotonic() + timeout_s
+    missing = []
+    for publisher in publishers:
+        remaining = Duration(nanoseconds=max(int((deadline - time.monotonic()) * 1e9), 0))
+        if not publisher.wait_for_all_acked(remaining):
+            missing.append(publisher.topic_name)
+    return missing
 
 
 def run_node(make_node: Callable[[], Node], args: Sequence[str] | None = None) -> int:

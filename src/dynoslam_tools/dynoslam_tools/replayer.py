@@ -12,10 +12,11 @@ from rosbags.highlevel import AnyReader
 from rosgraph_msgs.msg import Clock
 
 from dynoslam_tools.bag import message_class, replay_qos, typestore_with
-from dynoslam_tools.node_runner import EpisodeNode
+from dynoslam_tools.node_runner import EpisodeNode, unacknowledged
 from dynoslam_tools.ros_time import to_stamp
 
 CLOCK_TOPIC = '/clock'
+ACK_TIMEOUT_S = 5.0  # [s wall] at the end of the bag, for all topics together
 
 
 @dataclass(frozen=True)
@@ -103,8 +104,10 @@ class BagPlayer(EpisodeNode):
             self.next_index += 1
         if self.next_index == len(self.messages):
             if not self.loop:
-                self.finished.set_result(0)
                 self.timer.cancel()
+                for topic in unacknowledged(self.publishers_by_topic.values(), ACK_TIMEOUT_S):
+                    self.get_logger().warning(f'{topic}: not every subscriber acknowledged the last messages')
+                self.finished.set_result(0)
                 return
             self.loops += 1
             self.next_index = 0
