@@ -287,6 +287,17 @@ def _cpu_model() -> str:
         return next((line.split(':', 1)[1].strip() for line in cpuinfo if line.startswith('model name')), 'unknown')
 
 
+def _report_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument('--write', type=Path, metavar='FILE.md', help='also write the result as a Markdown page')
+    parser.add_argument('--json', action='store_true')
+
+
+def _episode_options(parser: argparse.ArgumentParser, episodes: int) -> None:
+    parser.add_argument('--episodes', type=int, default=episodes)
+    parser.add_argument('--seed', type=int, default=0, help='first episode seed (episodes use seed, seed+1, ...)')
+    parser.add_argument('--workers', type=int, default=1, help='processes (in-process evaluation)')
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The ``dynoslam`` argument parser."""
     parser = argparse.ArgumentParser(prog='dynoslam', description=__doc__.splitlines()[0])
@@ -344,8 +355,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument('--pedestrians', type=int, nargs='+', default=[15, 100])
     sim.add_argument('--steps', type=int, default=5000, help='physics steps per measurement')
     sim.add_argument('--seed', type=int, default=0)
-    sim.add_argument('--write', type=Path, metavar='FILE.md', help='also write the result as a Markdown page')
-    sim.add_argument('--json', action='store_true')
+    _report_options(sim)
     backend = bench_sub.add_parser('backend', help='backend update latency and memory')
     backend.set_defaults(bench_handler=cmd_bench_backend)
     backend.add_argument('--pedestrians', type=int, nargs='+', default=[1, 5, 15, 30, 60])
@@ -353,29 +363,23 @@ def build_parser() -> argparse.ArgumentParser:
     backend.add_argument('--long-steps', type=int, default=6000, help='updates of the long run (6000 = 10 minutes)')
     backend.add_argument('--prior', choices=['none', 'cvm'], default='cvm')
     backend.add_argument('--seed', type=int, default=0)
-    backend.add_argument('--write', type=Path, metavar='FILE.md', help='also write the result as a Markdown page')
-    backend.add_argument('--json', action='store_true')
+    _report_options(backend)
 
     planner = bench_sub.add_parser('planner', help='MPC solve latency')
     planner.set_defaults(bench_handler=cmd_bench_planner)
     planner.add_argument('--pedestrians', type=int, nargs='+', default=[0, 5, 15, 30])
     planner.add_argument('--solves', type=int, default=300, help='solves per crowd size')
     planner.add_argument('--seed', type=int, default=0)
-    planner.add_argument('--write', type=Path, metavar='FILE.md', help='also write the result as a Markdown page')
-    planner.add_argument('--json', action='store_true')
+    _report_options(planner)
 
     closed = command('closed-loop', cmd_closed_loop, 'navigate seeded episodes in closed loop with the MPC')
-    closed.add_argument('--episodes', type=int, default=200)
-    closed.add_argument('--seed', type=int, default=0, help='first episode seed (episodes use seed, seed+1, ...)')
+    _episode_options(closed, episodes=200)
     closed.add_argument('--perception', choices=['ground_truth', 'slam'], default='slam')
     closed.add_argument('--predictor', choices=['none', 'cvm'], default='cvm')
-    closed.add_argument('--workers', type=int, default=1)
-    closed.add_argument('--write', type=Path, metavar='FILE.md', help='also write the result as a Markdown page')
-    closed.add_argument('--json', action='store_true')
+    _report_options(closed)
 
     evaluate = command('evaluate', cmd_evaluate, 'evaluate the backend on seeded simulated episodes')
-    evaluate.add_argument('--episodes', type=int, default=100)
-    evaluate.add_argument('--seed', type=int, default=0, help='first episode seed (episodes use seed, seed+1, ...)')
+    _episode_options(evaluate, episodes=100)
     evaluate.add_argument('--prior', choices=['none', 'cvm'], default='cvm', help='pedestrian motion prior')
     evaluate.add_argument('--protocol', choices=['windowed', 'online', 'both'], default='both')
     evaluate.add_argument('--window', type=int, default=20, help='window length in steps')
@@ -383,9 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument('--pedestrians', type=int, help='fixed crowd size (default uniform 1..15)')
     evaluate.add_argument('--field-of-view', type=float, default=6.283185307179586, help='sensor field of view [rad]')
     evaluate.add_argument('--miss-probability', type=float, default=0.0)
-    evaluate.add_argument('--workers', type=int, default=1)
-    evaluate.add_argument('--write', type=Path, metavar='FILE.md', help='also write the result as a Markdown page')
-    evaluate.add_argument('--json', action='store_true')
+    _report_options(evaluate)
     return parser
 
 
