@@ -264,19 +264,6 @@ class DynamicSlam:
             pedestrian, position, marginals.at(key, key), velocity, velocity_covariance, cross, detected
         )
 
-    def histories(self, length: int) -> dict[int, np.ndarray]:
-        """Smoothed positions of the newest ``length`` steps of every pedestrian tracked that long, oldest first."""
-        if self.step + 1 < length:
-            return {}
-        steps = range(self.step - length + 1, self.step + 1)
-        tracked = set(self.pedestrians_at.get(self.step, []))
-        for step in steps:
-            tracked &= set(self.pedestrians_at.get(step, []))
-        return {
-            p: np.array([self.smoother.calculateEstimatePoint2(position_key(p, s)) for s in steps])
-            for p in sorted(tracked)
-        }
-
     def window(self) -> list[tuple[int, np.ndarray, dict[int, np.ndarray]]]:
         """(step, robot pose, pedestrian positions) of every step still in the window, smoothed, oldest first."""
         everything = self.smoother.calculateEstimate()
