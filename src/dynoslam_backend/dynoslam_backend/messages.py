@@ -6,7 +6,7 @@ import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from geometry_msgs.msg import Point, PoseWithCovarianceStamped, Quaternion, Vector3
+from geometry_msgs.msg import Point, PoseWithCovarianceStamped, Vector3
 from nav_msgs.msg import Odometry
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
@@ -16,6 +16,7 @@ from dynoslam_backend.graph import Track
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput
 from dynoslam_backend.slam import PedestrianEstimate, StepEstimate
 from dynoslam_msgs.msg import AgentState, AgentStateArray, PedestrianPrediction, PredictionArray, RangeBearingArray
+from dynoslam_tools.ros_geometry import yaw_quaternion
 from dynoslam_tools.ros_time import to_stamp
 
 MAP_FRAME = 'map'
@@ -58,10 +59,6 @@ def _header(time_ns: int) -> Header:
     return Header(stamp=to_stamp(time_ns), frame_id=MAP_FRAME)
 
 
-def _yaw_quaternion(yaw: float) -> Quaternion:
-    return Quaternion(z=math.sin(0.5 * yaw), w=math.cos(0.5 * yaw))
-
-
 def map_frame_covariance(pose: np.ndarray, tangent_covariance: np.ndarray) -> np.ndarray:
     """Pose2 covariance from tangent (robot-frame x, y; theta) to map-frame coordinates (x, y, yaw).
 
@@ -80,7 +77,7 @@ def robot_pose_message(estimate: StepEstimate) -> PoseWithCovarianceStamped:
     x, y, theta = (float(v) for v in estimate.robot_pose)
     message = PoseWithCovarianceStamped(header=_header(estimate.time_ns))
     message.pose.pose.position = Point(x=x, y=y)
-    message.pose.pose.orientation = _yaw_quaternion(theta)
+    message.pose.pose.orientation = yaw_quaternion(theta)
     planar = map_frame_covariance(estimate.robot_pose, estimate.robot_covariance)
     covariance = np.zeros((6, 6))
     covariance[np.ix_(ROS_POSE_INDICES, ROS_POSE_INDICES)] = planar
@@ -137,7 +134,7 @@ def _ellipse(header: Header, step: int, pedestrian: int, mean: np.ndarray, covar
     major, minor = (2.0 * ELLIPSE_SIGMAS * math.sqrt(max(float(v), 0.0)) for v in eigenvalues[::-1])
     marker = Marker(header=header, ns=f'ellipse_{step}', id=pedestrian, type=Marker.CYLINDER, action=Marker.ADD)
     marker.pose.position = Point(x=float(mean[0]), y=float(mean[1]))
-    marker.pose.orientation = _yaw_quaternion(math.atan2(eigenvectors[1, -1], eigenvectors[0, -1]))
+    marker.pose.orientation = yaw_quaternion(math.atan2(eigenvectors[1, -1], eigenvectors[0, -1]))
     marker.scale = Vector3(x=major, y=minor, z=0.01)
     marker.color = ColorRGBA(r=0.9, g=0.2, b=0.6, a=0.25)
     return marker

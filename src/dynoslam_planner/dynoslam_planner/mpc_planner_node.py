@@ -28,6 +28,7 @@ from dynoslam_planner.mpc import MpcPlanner, Obstacle, PlannerConfig
 from dynoslam_tools.node_runner import run_node
 from dynoslam_tools.parameters import declare_defaults
 from dynoslam_tools.qos import SENSOR_QOS, STEP_QOS
+from dynoslam_tools.ros_geometry import quaternion_yaw
 from dynoslam_tools.ros_time import from_stamp
 
 WARN_PERIOD_S = 2.0
@@ -36,12 +37,6 @@ WARN_PERIOD_S = 2.0
 def planner_config(p: dict[str, Any]) -> PlannerConfig:
     """The core's configuration from the node's parameters."""
     return PlannerConfig(max_speed=float(p['max_speed']), confidence=float(p['confidence']))
-
-
-def yaw_of(message: PoseWithCovarianceStamped) -> float:
-    """Heading of the pose's quaternion (rotation about z)."""
-    q = message.pose.pose.orientation
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
 
 
 def obstacle_of(prediction: PedestrianPrediction, config: PlannerConfig) -> Obstacle | str:
@@ -103,7 +98,7 @@ class MpcPlannerNode(Node):
 
     def on_pose(self, message: PoseWithCovarianceStamped) -> None:
         position = message.pose.pose.position
-        pose = (position.x, position.y, yaw_of(message))
+        pose = (position.x, position.y, quaternion_yaw(message.pose.pose.orientation))
         if not all(math.isfinite(v) for v in pose):
             self.warn('ignoring a non-finite slam/robot_pose')
             return

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import math
-
-from geometry_msgs.msg import Point, Quaternion, Vector3
+from geometry_msgs.msg import Point, Vector3
 from nav_msgs.msg import Odometry as OdometryMsg
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import ColorRGBA, Header
@@ -13,6 +11,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from dynoslam_msgs.msg import AgentState, AgentStateArray, RangeBearing, RangeBearingArray
 from dynoslam_sim.sensors import Detections, Odometry
 from dynoslam_sim.simulation import GroundTruth
+from dynoslam_tools.ros_geometry import yaw_quaternion
 from dynoslam_tools.ros_time import to_stamp
 
 MAP_FRAME, ODOM_FRAME, BASE_FRAME = 'map', 'odom', 'base_link'
@@ -21,11 +20,6 @@ MAP_FRAME, ODOM_FRAME, BASE_FRAME = 'map', 'odom', 'base_link'
 def clock_message(time_ns: int) -> Clock:
     """The simulated time."""
     return Clock(clock=to_stamp(time_ns))
-
-
-def yaw_quaternion(yaw: float) -> Quaternion:
-    """A rotation about z."""
-    return Quaternion(z=math.sin(0.5 * yaw), w=math.cos(0.5 * yaw))
 
 
 def odometry_message(time_ns: int, odometry: Odometry, dead_reckoned: tuple[float, float, float]) -> OdometryMsg:
