@@ -135,8 +135,8 @@ def test_larger_covariance_keeps_a_larger_distance(planner: MpcPlanner) -> None:
     _, certain = drive(planner, [static(pedestrian)])
     _, uncertain = drive(planner, [static(pedestrian, variance=0.1)])
     assert math.dist(uncertain[-1, :2], GOAL) < 0.3
-    # the 95 % ellipse of sigma^2 = 0.1 adds sqrt(5.99 * 0.1) = 0.77 m to the clearance radius
-    assert min_distance(uncertain, pedestrian) > min_distance(certain, pedestrian) + 0.4
+    growth = math.sqrt(chi2_quantile_2dof(CONFIG.confidence) * 0.1)  # 0.32 m for the 1-sigma ellipse
+    assert min_distance(uncertain, pedestrian) > min_distance(certain, pedestrian) + 0.6 * growth
 
 
 def test_pedestrian_already_inside_its_ellipse_still_gives_a_plan(planner: MpcPlanner) -> None:

@@ -64,14 +64,16 @@ class PlannerConfig:
     max_angular_speed: float = math.radians(50)  # [rad/s]
     robot_radius: float = 0.35  # [m]
     pedestrian_radius: float = 0.3  # [m]
-    confidence: float = 0.95  # probability mass of the predicted position kept clear (chi^2, 2 dof)
+    confidence: float = 0.3935  # probability mass kept clear (chi^2, 2 dof): the 1-sigma ellipse (see README)
+    max_position_std: float = math.inf  # [m] cap on each predicted std (eigenvalue clip) against freezing
     max_pedestrians: int = 30  # pedestrians considered per solve; beyond, the nearest over the horizon are kept
     constraints_per_step: int = 6  # most NLP constraint slots per step, given to the ellipses nearest the guess
     max_rescreens: int = 2  # re-solves when a pedestrian without a slot is violated by the solution
     safety_margin: float = 0.1  # [m] added to the radii in the NLP (sampling at 10 Hz, tracking errors)
     goal_weight: float = 1.0  # per step, on the pseudo-Huber distance to the goal
-    terminal_weight: float = 5.0  # extra weight of the last step's goal distance
+    terminal_weight: float = 20.0  # extra weight of the last step's goal distance
     goal_huber_radius: float = 0.5  # [m] pseudo-Huber scale: quadratic inside, linear outside
+    heading_weight: float = 2.0  # on the last step's sqrt(d^2 + huber^2) - (goal - p) . (cos, sin)(theta)
     speed_change_weight: float = 0.5  # on (v_k - v_{k-1})^2; v_{-1} is the command being executed
     turn_change_weight: float = 0.5  # on (omega_k - omega_{k-1})^2
     turn_weight: float = 0.05  # on omega_k^2
@@ -225,8 +227,9 @@ class MpcPlanner:
         """The chi^2 ellipses grown by the radii (outer ellipse of the Minkowski sum), as inverse shapes."""
         cfg = self.config
         radius = cfg.robot_radius + cfg.pedestrian_radius + cfg.safety_margin
-        values, vectors = np.linalg.eigh(covariances)  # clip negative eigenvalues: a PSD spread
-        spread = self._chi2 * (vectors * np.maximum(values, 0.0)[..., None, :]) @ vectors.swapaxes(-1, -2)
+        values, vectors = np.linalg.eigh(covariances)  # a PSD spread, each std at most max_position_std
+        values = np.clip(values, 0.0, cfg.max_position_std**2)
+        spread = self._chi2 * (vectors * values[..., None, :]) @ vectors.swapaxes(-1, -2)
         c = np.sqrt((spread[..., 0, 0] + spread[..., 1, 1]) / (2.0 * radius**2))
         inverse_c = np.divide(1.0, c, out=np.zeros_like(c), where=c > 1e-12)
         shape = (1.0 + inverse_c)[..., None, None] * spread + ((1.0 + c) * radius**2)[..., None, None] * np.eye(2)
@@ -295,10 +298,13 @@ class MpcPlanner:
     ) -> np.ndarray:
         """The NLP's cost of each candidate (C, N, 2) from ``state``, with every ellipse's violation as slack."""
         cfg = self.config
-        positions = _rollout_positions(state, candidates, cfg.dt)  # (C, N, 2)
+        positions, last_heading = _rollout_positions(state, candidates, cfg.dt)  # (C, N, 2), (C,)
         delta = cfg.goal_huber_radius
         distance = np.sqrt(np.sum((positions - goal) ** 2, axis=2) + delta**2) - delta
         cost = cfg.goal_weight * distance.sum(axis=1) + cfg.terminal_weight * distance[:, -1]
+        to_goal = goal - positions[:, -1]
+        facing = to_goal[:, 0] * np.cos(last_heading) + to_goal[:, 1] * np.sin(last_heading)
+        cost += cfg.heading_weight * (np.sqrt(np.sum(to_goal**2, axis=1) + delta**2) - facing)
         previous = np.concatenate([np.broadcast_to(state[3:], (len(candidates), 1, _NU)), candidates[:, :-1]], axis=1)
         change = ((candidates - previous) ** 2).sum(axis=1)  # (C, 2)
         cost += cfg.speed_change_weight * change[:, 0] + cfg.turn_change_weight * change[:, 1]
@@ -418,12 +424,12 @@ def _rollout(state: np.ndarray, controls: np.ndarray, dt: float) -> np.ndarray:
     return states
 
 
-def _rollout_positions(state: np.ndarray, controls: np.ndarray, dt: float) -> np.ndarray:
-    """Positions (C, N, 2) at steps 1..N from ``state`` under each of ``controls`` (C, N, 2)."""
-    turns = np.cumsum(controls[..., 1], axis=1)[:, :-1]
-    headings = state[2] + dt * np.concatenate([np.zeros((len(controls), 1)), turns], axis=1)
+def _rollout_positions(state: np.ndarray, controls: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (C, N, 2) at steps 1..N and the last heading (C,) from ``state`` under ``controls`` (C, N, 2)."""
+    turns = np.cumsum(controls[..., 1], axis=1)
+    headings = state[2] + dt * np.concatenate([np.zeros((len(controls), 1)), turns[:, :-1]], axis=1)
     steps = dt * controls[..., :1] * np.stack([np.cos(headings), np.sin(headings)], axis=-1)
-    return state[:2] + np.cumsum(steps, axis=1)
+    return state[:2] + np.cumsum(steps, axis=1), state[2] + dt * turns[:, -1]
 
 
 def _constant_twists(cfg: PlannerConfig) -> np.ndarray:
@@ -492,6 +498,9 @@ def _build_nlp(cfg: PlannerConfig) -> _Nlp:
         weight = cfg.goal_weight + (cfg.terminal_weight if i == n - 1 else 0.0)
         distance2 = ca.sumsqr(states[i + 1][:2] - goal)
         cost += weight * (ca.sqrt(distance2 + cfg.goal_huber_radius**2) - cfg.goal_huber_radius)
+    to_goal = goal - states[n][:2]
+    facing = to_goal[0] * ca.cos(states[n][2]) + to_goal[1] * ca.sin(states[n][2])
+    cost += cfg.heading_weight * (ca.sqrt(ca.sumsqr(to_goal) + cfg.goal_huber_radius**2) - facing)
     variables.append(states[n])
     problem = {'x': ca.vertcat(*variables), 'f': cost, 'g': ca.vertcat(*constraints), 'p': params}
     solver = ca.nlpsol('mpc', cfg.solver, problem, _solver_options(cfg, equality))

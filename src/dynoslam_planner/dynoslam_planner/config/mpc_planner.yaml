@@ -7,4 +7,4 @@ mpc_planner:
     pose_timeout: 0.5         # [s] no slam/robot_pose this recent: stop
     goal_radius: 0.3          # [m] within it the robot stops (zero cmd_vel)
     max_speed: 1.8            # [m/s] PlannerConfig.max_speed
-    confidence: 0.95          # PlannerConfig.confidence: probability mass of each prediction kept clear
+    confidence: 0.3935         # PlannerConfig.confidence: probability mass of each prediction kept clear
