@@ -38,6 +38,7 @@ from dynoslam_backend.slam import DynamicSlam, PedestrianEstimate, StepEstimate
 from dynoslam_msgs.msg import AgentStateArray, PredictionArray, RangeBearingArray
 from dynoslam_tools.node_runner import run_node
 from dynoslam_tools.parameters import declare_defaults
+from dynoslam_tools.prediction_messages import prediction_markers, predictions_message
 from dynoslam_tools.qos import STEP_QOS, reliable
 from dynoslam_tools.ros_time import from_stamp
 
@@ -46,6 +47,8 @@ OUTPUT_QOS = reliable(OUTPUT_DEPTH)
 MAX_BUFFERED = 100  # odometry and sweeps waiting to be paired
 CHECK_PERIOD_S = 0.05  # wall-clock period of the odometry-timeout and start-up checks
 WARN_PERIOD_S = 2.0
+
+PREDICTION_MODEL = 'cvm'
 
 
 def backend_config(p: dict[str, Any]) -> BackendConfig:
@@ -231,8 +234,8 @@ class DynamicSlamNode(Node):
         return (
             messages.robot_pose_message(estimate),
             messages.pedestrians_message(estimate.time_ns, confirmed),
-            messages.predictions_message(estimate.time_ns, forecasts),
-            messages.prediction_markers(estimate.time_ns, forecasts),
+            predictions_message(estimate.time_ns, PREDICTION_MODEL, forecasts),
+            prediction_markers(estimate.time_ns, forecasts),
         )
 
     def forecasts(self, pedestrians: list[PedestrianEstimate], step_dt: float) -> list[Forecast]:

@@ -7,21 +7,10 @@ forward plus a white-noise acceleration of spectral density q [m^2/s^3].
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from dynoslam_backend.slam import PedestrianEstimate
-
-
-@dataclass(frozen=True)
-class Forecast:
-    """Positions at steps 1..T after the estimate's time."""
-
-    pedestrian: int
-    dt: float
-    means: np.ndarray  # (T, 2)
-    covariances: np.ndarray  # (T, 2, 2), symmetric positive definite
+from dynoslam_tools.prediction_messages import PedestrianForecast as Forecast
 
 
 def cvm_forecast(

@@ -8,21 +8,15 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 from geometry_msgs.msg import Point, PoseWithCovarianceStamped, Vector3
 from nav_msgs.msg import Odometry
-from std_msgs.msg import ColorRGBA, Header
-from visualization_msgs.msg import Marker, MarkerArray
 
-from dynoslam_backend.forecast import Forecast
 from dynoslam_backend.graph import Track
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput
 from dynoslam_backend.slam import PedestrianEstimate, StepEstimate
-from dynoslam_msgs.msg import AgentState, AgentStateArray, PedestrianPrediction, PredictionArray, RangeBearingArray
+from dynoslam_msgs.msg import AgentState, AgentStateArray, RangeBearingArray
+from dynoslam_tools.prediction_messages import map_header
 from dynoslam_tools.ros_geometry import yaw_quaternion
-from dynoslam_tools.ros_time import to_stamp
 
-MAP_FRAME = 'map'
-PREDICTION_MODEL = 'cvm'
 ROS_POSE_INDICES = (0, 1, 5)  # x, y, yaw in the 6x6 (x, y, z, roll, pitch, yaw) covariance
-ELLIPSE_SIGMAS = 2.0
 
 
 def _sigma(variance: float, fallback: float) -> float:
@@ -55,10 +49,6 @@ def detections_input(message: RangeBearingArray) -> DetectionsInput:
     )
 
 
-def _header(time_ns: int) -> Header:
-    return Header(stamp=to_stamp(time_ns), frame_id=MAP_FRAME)
-
-
 def map_frame_covariance(pose: np.ndarray, tangent_covariance: np.ndarray) -> np.ndarray:
     """Pose2 covariance from tangent (robot-frame x, y; theta) to map-frame coordinates (x, y, yaw).
 
@@ -75,7 +65,7 @@ def map_frame_covariance(pose: np.ndarray, tangent_covariance: np.ndarray) -> np
 def robot_pose_message(estimate: StepEstimate) -> PoseWithCovarianceStamped:
     """The robot pose in map; the 6x6 covariance holds the x, y, yaw blocks (z, roll, pitch: 0, planar)."""
     x, y, theta = (float(v) for v in estimate.robot_pose)
-    message = PoseWithCovarianceStamped(header=_header(estimate.time_ns))
+    message = PoseWithCovarianceStamped(header=map_header(estimate.time_ns))
     message.pose.pose.position = Point(x=x, y=y)
     message.pose.pose.orientation = yaw_quaternion(theta)
     planar = map_frame_covariance(estimate.robot_pose, estimate.robot_covariance)
@@ -108,58 +98,4 @@ def _agent_state(pedestrian: PedestrianEstimate) -> AgentState:
 
 def pedestrians_message(time_ns: int, pedestrians: Sequence[PedestrianEstimate]) -> AgentStateArray:
     """Estimated pedestrians in map: position, velocity (0 if unknown), heading of the velocity, covariance."""
-    return AgentStateArray(header=_header(time_ns), agents=[_agent_state(p) for p in pedestrians])
-
-
-def predictions_message(time_ns: int, forecasts: Sequence[Forecast]) -> PredictionArray:
-    """CVM forecasts starting from the estimate at ``time_ns``."""
-    return PredictionArray(
-        header=_header(time_ns),
-        model=PREDICTION_MODEL,
-        predictions=[
-            PedestrianPrediction(
-                id=int(f.pedestrian),
-                dt=float(f.dt),
-                mean=[Point(x=float(x), y=float(y)) for x, y in f.means],
-                covariance=f.covariances.ravel().tolist(),
-            )
-            for f in forecasts
-        ],
-    )
-
-
-def _ellipse(header: Header, step: int, pedestrian: int, mean: np.ndarray, covariance: np.ndarray) -> Marker:
-    """A flat cylinder spanning the 2-sigma ellipse of one forecast step."""
-    eigenvalues, eigenvectors = np.linalg.eigh(covariance)  # ascending: the last is the major axis
-    major, minor = (2.0 * ELLIPSE_SIGMAS * math.sqrt(max(float(v), 0.0)) for v in eigenvalues[::-1])
-    marker = Marker(header=header, ns=f'ellipse_{step}', id=pedestrian, type=Marker.CYLINDER, action=Marker.ADD)
-    marker.pose.position = Point(x=float(mean[0]), y=float(mean[1]))
-    marker.pose.orientation = yaw_quaternion(math.atan2(eigenvectors[1, -1], eigenvectors[0, -1]))
-    marker.scale = Vector3(x=major, y=minor, z=0.01)
-    marker.color = ColorRGBA(r=0.9, g=0.2, b=0.6, a=0.25)
-    return marker
-
-
-def _path(header: Header, forecast: Forecast) -> Marker:
-    marker = Marker(header=header, ns='paths', id=int(forecast.pedestrian), type=Marker.LINE_STRIP, action=Marker.ADD)
-    marker.pose.orientation.w = 1.0
-    marker.points = [Point(x=float(x), y=float(y)) for x, y in forecast.means]
-    marker.scale.x = 0.03
-    marker.color = ColorRGBA(r=0.9, g=0.2, b=0.6, a=0.9)
-    return marker
-
-
-def prediction_markers(time_ns: int, forecasts: Sequence[Forecast]) -> MarkerArray:
-    """Clear the previous markers, then per pedestrian its mean path and ellipses at T/4, T/2 and T."""
-    header = _header(time_ns)
-    markers = [Marker(header=header, action=Marker.DELETEALL)]
-    for forecast in forecasts:
-        markers.append(_path(header, forecast))
-        horizon = len(forecast.means)
-        for step in sorted({max(horizon // 4, 1), max(horizon // 2, 1), horizon}):
-            markers.append(
-                _ellipse(
-                    header, step, int(forecast.pedestrian), forecast.means[step - 1], forecast.covariances[step - 1]
-                )
-            )
-    return MarkerArray(markers=markers)
+    return AgentStateArray(header=map_header(time_ns), agents=[_agent_state(p) for p in pedestrians])
