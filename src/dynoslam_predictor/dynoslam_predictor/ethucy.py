@@ -1,0 +1,318 @@
+"""ETH/UCY leave-one-scene-out evaluation (ROS-free): 8 observed and 12 predicted steps at 2.5 Hz.
+
+Windows follow the Social-GAN / Social-STGCNN sequence protocol (every 20-step span, the pedestrians present in
+all of it are evaluated), but what the predictor sees is cut at the last observed step: every pedestrian with
+its last two positions there (neighbours included), and nothing of any later step. Not even who stays in the
+scene: the evaluated pedestrians are not marked in the ``History``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from dynoslam_predictor.interface import Forecast, History, Predictor, Trajectories
+from dynoslam_tools.metrics import coverage_and_nll
+
+DT = 0.4  # [s] 2.5 Hz
+FRAME_STEP = 10  # frame ids per step
+OBSERVED, PREDICTED = 8, 12
+DATA_ENV = 'DYNOSLAM_ETHUCY'
+MODELS = ('cvm', 'mlp', 'gat', 'gat_stochastic')
+WEIGHTS_DIR = Path(__file__).resolve().parent / 'weights'
+GOALS = {'ade_vs_cvm': 0.9, 'fde_vs_cvm': 0.9, 'best_ade': 0.30, 'best_fde': 0.55}
+"""Targets of a learned model: ratios to CVM on the same windows (deterministic) and best-of-20 [m]."""
+
+PredictorFactory = Callable[[str, list[Trajectories], list[Trajectories]], Predictor]
+
+
+@dataclass(frozen=True)
+class FoldSpec:
+    """One leave-one-scene-out fold: its files, relative to the data directory."""
+
+    test: tuple[str, ...]
+    train: tuple[str, ...]
+    val: tuple[str, ...]
+
+
+SCENES = (
+    'biwi_eth',
+    'biwi_hotel',
+    'crowds_zara01',
+    'crowds_zara02',
+    'crowds_zara03',
+    'students001',
+    'students003',
+    'uni_examples',
+)
+_TEST_SCENES = {
+    'ETH': ('biwi_eth',),
+    'HOTEL': ('biwi_hotel',),
+    'UNIV': ('students001', 'students003'),
+    'ZARA1': ('crowds_zara01',),
+    'ZARA2': ('crowds_zara02',),
+}
+
+
+def _fold(test_scenes: tuple[str, ...]) -> FoldSpec:
+    """Test on the whole test scenes; train and validate on every other scene's parts."""
+    others = [scene for scene in SCENES if scene not in test_scenes]
+    return FoldSpec(
+        test=tuple(f'all_data/{scene}.txt' for scene in test_scenes),
+        train=tuple(f'train/{scene}_train.txt' for scene in others),
+        val=tuple(f'val/{scene}_val.txt' for scene in others),
+    )
+
+
+FOLDS: dict[str, FoldSpec] = {name: _fold(scenes) for name, scenes in _TEST_SCENES.items()}
+
+
+class Window(NamedTuple):
+    """One evaluation instant: what the predictor gets and what it is scored on."""
+
+    history: History  # every pedestrian with positions at steps t-1 and t, cut at t
+    evaluated: np.ndarray  # (E,) rows of history.positions present over all observed and predicted steps
+    future: np.ndarray  # (E, predicted, 2) their true positions at steps t+1..t+predicted
+    step: int  # t, the row of the last observed position in the scene
+
+
+def default_data_dir() -> Path:
+    """$DYNOSLAM_ETHUCY, else ``<repo>/../shared/data/ethucy``."""
+    return Path(os.environ.get(DATA_ENV) or Path(__file__).resolve().parents[3].parent / 'shared/data/ethucy')
+
+
+def load_scene(path: str | Path) -> Trajectories:
+    """A ``frame ped_id x y`` file on the regular grid of its frames (row = (frame - first) / 10), ids sorted."""
+    data = np.loadtxt(path, ndmin=2)
+    offsets = (data[:, 0] - data[:, 0].min()) / FRAME_STEP
+    rows = np.rint(offsets).astype(int)
+    if not np.allclose(offsets, rows):
+        raise ValueError(f'{path}: frame ids are not on a grid of {FRAME_STEP}')
+    ids, columns = np.unique(data[:, 1], return_inverse=True)
+    if len(np.unique(rows * len(ids) + columns)) < len(rows):
+        raise ValueError(f'{path}: a pedestrian appears twice in one frame')
+    positions = np.full((rows.max() + 1, len(ids), 2), np.nan)
+    positions[rows, columns] = data[:, 2:4]
+    return Trajectories(positions=positions, ids=ids.astype(np.int64), dt=DT)
+
+
+def load_files(names: Sequence[str], data_dir: Path | None = None) -> list[Trajectories]:
+    """The scenes of ``names`` (paths relative to the data directory)."""
+    root = data_dir or default_data_dir()
+    return [load_scene(root / name) for name in names]
+
+
+def history_at(traj: Trajectories, step: int, observed: int = OBSERVED) -> tuple[History, np.ndarray]:
+    """History of rows step-observed+1..step of each pedestrian finite at steps t-1 and t, and their columns."""
+    if not 1 <= observed - 1 <= step < len(traj.positions):
+        raise ValueError(f'step {step} needs {observed} >= 2 observed rows inside the scene')
+    cut = traj.positions[step - observed + 1 : step + 1]
+    agents = np.flatnonzero(np.isfinite(cut[-2:]).all(axis=(0, 2)))
+    return History(positions=cut[:, agents].transpose(1, 0, 2).copy(), dt=traj.dt), agents
+
+
+def windows(traj: Trajectories, observed: int = OBSERVED, predicted: int = PREDICTED) -> Iterator[Window]:
+    """Every step t at which some pedestrian is present at all of t-observed+1..t+predicted, in scene order."""
+    span = observed + predicted
+    finite = np.isfinite(traj.positions).all(axis=2)
+    counts = np.concatenate([np.zeros((1, finite.shape[1]), int), np.cumsum(finite, axis=0)])
+    full = counts[span:] - counts[:-span] == span  # (starts, A): present over the whole span from that start
+    for start in np.flatnonzero(full.any(axis=1)):
+        step = int(start) + observed - 1
+        history, agents = history_at(traj, step, observed)
+        evaluated = np.flatnonzero(full[start, agents])
+        future = traj.positions[step + 1 : step + predicted + 1, agents[evaluated]].transpose(1, 0, 2)
+        yield Window(history, evaluated, future, step)
+
+
+@dataclass
+class _Scores:
+    """Per evaluated pedestrian, accumulated over windows."""
+
+    errors: list[np.ndarray] = field(default_factory=list)  # (E, T) displacement of the mean
+    best: list[np.ndarray] = field(default_factory=list)  # (E, 2) best-of-N ADE and FDE; NaN without samples
+    means: list[np.ndarray] = field(default_factory=list)  # (E, T, 2)
+    covariances: list[np.ndarray] = field(default_factory=list)  # (E, T, 2, 2)
+    truths: list[np.ndarray] = field(default_factory=list)  # (E, T, 2)
+
+    def add(self, forecast: Forecast, window: Window) -> None:
+        """Score one forecast on its window's evaluated pedestrians."""
+        means, truth = forecast.means[window.evaluated], window.future
+        self.errors.append(np.linalg.norm(means - truth, axis=2))
+        self.means.append(means)
+        self.covariances.append(forecast.covariances[window.evaluated])
+        self.truths.append(truth)
+        if forecast.samples is None:
+            self.best.append(np.full((len(means), 2), np.nan))
+            return
+        sample_errors = np.linalg.norm(forecast.samples[:, window.evaluated] - truth, axis=3)  # (N, E, T)
+        self.best.append(np.column_stack((sample_errors.mean(axis=2).min(axis=0), sample_errors[..., -1].min(axis=0))))
+
+    def summary(self) -> dict[str, float | int | None]:
+        """ADE/FDE of the means, best-of-N ADE/FDE (None unless every forecast has samples) and calibration."""
+        errors, best = np.concatenate(self.errors), np.concatenate(self.best).mean(axis=0)
+        means, covariances, truths = (np.concatenate(a) for a in (self.means, self.covariances, self.truths))
+        final = _calibration(means[:, -1:], covariances[:, -1:], truths[:, -1:])
+        return {
+            'pedestrians': len(errors),
+            'ade': float(errors.mean()),
+            'fde': float(errors[:, -1].mean()),
+            **{key: None if np.isnan(v) else float(v) for key, v in zip(('best_ade', 'best_fde'), best, strict=True)},
+            **_calibration(means, covariances, truths),
+            **{f'{key}_final': value for key, value in final.items() if key != 'nll'},
+        }
+
+
+def _calibration(means: np.ndarray, covariances: np.ndarray, truths: np.ndarray) -> dict[str, float | None]:
+    """1- and 2-sigma coverage (d² ≤ 1, 4) and Gaussian NLL; None unless every covariance is positive definite."""
+    flat_cov = covariances.reshape(-1, 2, 2)
+    if not np.all(np.linalg.eigvalsh(flat_cov)[:, 0] > 0.0):
+        return {'coverage_1sigma': None, 'coverage_2sigma': None, 'nll': None}
+    result = coverage_and_nll(means.reshape(-1, 2), flat_cov, truths.reshape(-1, 2))
+    return {key: result[key] for key in ('coverage_1sigma', 'coverage_2sigma', 'nll')}
+
+
+def evaluate_scenes(
+    scenes: Sequence[Trajectories], predictor: Predictor, num_samples: int = 20, seed: int = 0
+) -> dict[str, float | int | None]:
+    """Metrics pooled over every window of ``scenes``; the window at step t draws its samples with seed + t."""
+    scores = _Scores()
+    count = 0
+    for traj in scenes:
+        for window in windows(traj):
+            scores.add(predictor.predict(window.history, PREDICTED, num_samples, seed + window.step), window)
+            count += 1
+    return {'windows': count, **scores.summary()}
+
+
+def evaluate_fold(
+    fold: FoldSpec, predictor: Predictor, num_samples: int = 20, seed: int = 0, data_dir: Path | None = None
+) -> dict[str, float | int | None]:
+    """Metrics of ``predictor`` on the fold's test scenes (pooled: UNIV is students001 + students003)."""
+    return evaluate_scenes(load_files(fold.test, data_dir), predictor, num_samples, seed)
+
+
+def evaluate(
+    predictor_factory: PredictorFactory,
+    folds: Sequence[str] = tuple(FOLDS),
+    num_samples: int = 20,
+    seed: int = 0,
+    data_dir: Path | None = None,
+) -> dict[str, Any]:
+    """Per-fold metrics of the predictor the factory builds from each fold's train and val scenes, and their mean."""
+    results = {}
+    for name in folds:
+        fold = FOLDS[name]
+        predictor = predictor_factory(name, load_files(fold.train, data_dir), load_files(fold.val, data_dir))
+        results[name] = evaluate_fold(fold, predictor, num_samples, seed, data_dir)
+    return {'folds': results, 'average': _average(list(results.values()))}
+
+
+def _average(results: list[dict[str, Any]]) -> dict[str, float | None]:
+    """Mean over folds of each metric (None if a fold lacks it); counts are summed."""
+    average: dict[str, float | None] = {}
+    for key in results[0]:
+        values = [result[key] for result in results]
+        if key in ('windows', 'pedestrians'):
+            average[key] = sum(values)
+        else:
+            average[key] = None if None in values else float(np.mean(values))
+    return average
+
+
+def weights_dir(fold: str) -> Path:
+    """The shipped weights of the models trained on fold ``fold``: ``<stem>.pt`` and ``<stem>.json`` per model."""
+    return WEIGHTS_DIR / f'ethucy_{fold.lower()}'
+
+
+def _cvm_factory(fold: str, train: list[Trajectories], val: list[Trajectories]) -> Predictor:
+    """Schöller's CVM: the last observed displacement, extrapolated (needs no training)."""
+    from dynoslam_predictor.models import CvmPredictor
+
+    return CvmPredictor(velocity_steps=1)
+
+
+def _learned_function(model: str, module: str, function: str) -> Callable[..., Predictor]:
+    """``dynoslam_predictor.<module>.<function>``, or SystemExit saying what --model needs."""
+    try:
+        return getattr(importlib.import_module(f'dynoslam_predictor.{module}'), function)
+    except (ImportError, AttributeError) as exc:
+        raise SystemExit(f'error: --model {model} needs dynoslam_predictor.{module}.{function} ({exc})') from exc
+
+
+def predictor_factory(model: str, train: bool, seed: int = 0) -> PredictorFactory:
+    """CVM; a learned model trained per fold (``train``) or loaded from its shipped per-fold weights."""
+    if model == 'cvm':
+        return _cvm_factory
+    if train:
+        fit = _learned_function(model, 'training', 'train_predictor')
+        return lambda fold, train_scenes, val_scenes: fit(model, train_scenes, val_scenes, seed=seed)
+    load = _learned_function(model, 'models', 'load_predictor')
+
+    def shipped(fold: str, train_scenes: list[Trajectories], val_scenes: list[Trajectories]) -> Predictor:
+        directory = weights_dir(fold)
+        if not (directory / f'{model.removesuffix("_stochastic")}.pt').is_file():
+            raise SystemExit(f'error: no shipped {model} weights in {directory}; train them with --train')
+        return load(model, directory, dt=DT)
+
+    return shipped
+
+
+def add_ethucy_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``dynoslam ethucy``."""
+    parser.add_argument('--model', choices=MODELS, default='cvm')
+    parser.add_argument('--train', action='store_true', help='train one model per fold (else load shipped weights)')
+    parser.add_argument('--data', type=Path, help=f'data directory (default ${DATA_ENV}, else ../shared/data/ethucy)')
+    parser.add_argument('--folds', nargs='+', choices=tuple(FOLDS), default=list(FOLDS), help='default: all five')
+    parser.add_argument('--seed', type=int, default=0, help='training seed; window at step t samples with seed + t')
+    parser.add_argument('--samples', type=int, default=20, help='samples of a stochastic model (best-of-N)')
+    parser.add_argument('--json', action='store_true')
+
+
+def _relative_to_cvm(result: dict[str, Any], cvm: dict[str, Any]) -> dict[str, Any]:
+    """ADE/FDE ratios to CVM on the same windows, per fold and averaged, and which GOALS the average meets."""
+    ratios = {
+        name: {f'{key}_vs_cvm': metrics[key] / cvm['folds'][name][key] for key in ('ade', 'fde')}
+        for name, metrics in result['folds'].items()
+    }
+    average = {f'{key}_vs_cvm': result['average'][key] / cvm['average'][key] for key in ('ade', 'fde')}
+    best = [result['average'][key] for key in ('best_ade', 'best_fde')]
+    met = {
+        'vs_cvm': all(average[key] <= GOALS[key] for key in average),
+        'best_of_n': None if None in best else best[0] <= GOALS['best_ade'] and best[1] <= GOALS['best_fde'],
+    }
+    return {'folds': ratios, 'average': average, 'goals': GOALS, 'goals_met': met}
+
+
+def _cell(value: float | int | None) -> str:
+    return '-' if value is None else str(value) if isinstance(value, int) else f'{value:.3f}'
+
+
+def format_table(result: dict[str, Any]) -> str:
+    """Markdown table: one row per fold and the average."""
+    columns = ('windows', 'pedestrians', 'ade', 'fde', 'best_ade', 'best_fde', 'coverage_1sigma', 'coverage_2sigma')
+    rows = [f'| fold | {" | ".join(columns)} |', '|---' * (len(columns) + 1) + '|']
+    for name, metrics in (*result['folds'].items(), ('average', result['average'])):
+        rows.append(f'| {name} | {" | ".join(_cell(metrics[key]) for key in columns)} |')
+    return '\n'.join(rows)
+
+
+def run_ethucy(args: argparse.Namespace) -> dict[str, Any]:
+    """``dynoslam ethucy``: evaluate, print the table (to stderr with --json) and return the result."""
+    data_dir = args.data or default_data_dir()
+    factory = predictor_factory(args.model, args.train, args.seed)
+    samples = args.samples if args.model.endswith('_stochastic') else 0  # deterministic models: no sampling
+    result = evaluate(factory, args.folds, samples, args.seed, data_dir)
+    if args.model != 'cvm':
+        result['relative'] = _relative_to_cvm(result, evaluate(_cvm_factory, args.folds, 0, args.seed, data_dir))
+    print(format_table(result), file=sys.stderr if args.json else sys.stdout, flush=True)
+    settings = {'model': args.model, 'train': args.train, 'seed': args.seed, 'samples': samples}
+    return {**settings, 'observed': OBSERVED, 'predicted': PREDICTED, 'dt': DT, 'data': str(data_dir), **result}
