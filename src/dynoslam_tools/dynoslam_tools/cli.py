@@ -7,6 +7,7 @@ Every command first prints what it runs with.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import platform
@@ -18,6 +19,15 @@ from typing import Any, Callable
 from dynoslam_tools.launcher import timestamp
 
 DEFAULT_BAG_DIR = Path('bags')
+
+# Commands whose options and handler live in their package (module, add-arguments function, run function);
+# imported only when one of them runs, so torch and pyarrow do not slow every other command down.
+PACKAGE_COMMANDS: dict[str, tuple[str, str, str, str]] = {
+    'generate': ('dynoslam_predictor.dataset', 'add_generate_arguments', 'run_generate',
+                 'generate the simulated pedestrian dataset (Parquet)'),
+    'ethucy': ('dynoslam_predictor.ethucy', 'add_ethucy_arguments', 'run_ethucy',
+               'leave-one-scene-out forecasting on ETH/UCY'),
+}
 
 
 def _announce(command: str, args: argparse.Namespace) -> None:
@@ -230,12 +240,14 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     from functools import partial
 
     from dynoslam_planner.closed_loop import ClosedLoopConfig, run_episode, summarize
+    from dynoslam_planner.mpc import PlannerConfig
 
-    config = ClosedLoopConfig(perception=args.perception, predictor=args.predictor)
+    planner = PlannerConfig() if args.confidence is None else PlannerConfig(confidence=args.confidence)
+    config = ClosedLoopConfig(perception=args.perception, predictor=args.predictor, planner=planner)
     seeds = list(range(args.seed, args.seed + args.episodes))
     results = _map_with_progress(partial(run_episode, config=config), seeds, args.workers, 'closed-loop')
-    summary = {'perception': args.perception, 'predictor': args.predictor, 'seeds': [seeds[0], seeds[-1]],
-               **summarize(results), **_machine()}
+    summary = {'perception': args.perception, 'predictor': args.predictor, 'confidence': planner.confidence,
+               'seeds': [seeds[0], seeds[-1]], **summarize(results), **_machine()}
     table = '| metric | mean | 95 % interval |\n|---|---|---|\n' + '\n'.join(_summary_rows(summary))
     print(table, file=sys.stderr if args.json else sys.stdout)
     if args.write:
@@ -298,8 +310,15 @@ def _episode_options(parser: argparse.ArgumentParser, episodes: int) -> None:
     parser.add_argument('--workers', type=int, default=1, help='processes (in-process evaluation)')
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``dynoslam`` argument parser."""
+def _run_package_command(args: argparse.Namespace) -> int:
+    module, _, run, _ = PACKAGE_COMMANDS[args.command]
+    result = getattr(importlib.import_module(module), run)(args)
+    _emit(result, getattr(args, 'json', False))
+    return 0
+
+
+def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
+    """The ``dynoslam`` argument parser; a package command gets its options only when ``selected``."""
     parser = argparse.ArgumentParser(prog='dynoslam', description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest='command', required=True)
 
@@ -376,6 +395,8 @@ def build_parser() -> argparse.ArgumentParser:
     _episode_options(closed, episodes=200)
     closed.add_argument('--perception', choices=['ground_truth', 'slam'], default='slam')
     closed.add_argument('--predictor', choices=['none', 'cvm'], default='cvm')
+    closed.add_argument('--confidence', type=float,
+                        help="probability mass of each forecast kept clear (default: the planner's, 1 sigma)")
     _report_options(closed)
 
     evaluate = command('evaluate', cmd_evaluate, 'evaluate the backend on seeded simulated episodes')
@@ -388,12 +409,18 @@ def build_parser() -> argparse.ArgumentParser:
     evaluate.add_argument('--field-of-view', type=float, default=6.283185307179586, help='sensor field of view [rad]')
     evaluate.add_argument('--miss-probability', type=float, default=0.0)
     _report_options(evaluate)
+
+    for name, (module, add_arguments, _, help_text) in PACKAGE_COMMANDS.items():
+        package_command = command(name, _run_package_command, help_text)
+        if name == selected:
+            getattr(importlib.import_module(module), add_arguments)(package_command)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``dynoslam``."""
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(next((a for a in argv if not a.startswith('-')), None)).parse_args(argv)
     _announce(args.command if args.command != 'bench' else f'bench {args.target}', args)
     return args.handler(args)
 
