@@ -72,9 +72,9 @@ class ReferenceCore:
         self.core = DynamicSlam(backend_config(parameters), tuple(parameters['initial_pose']))
 
     def step(
-        self, detections: RangeBearingArray, odometry: Odometry | None
+        self, detections: RangeBearingArray, odometry: Odometry | None, priors: dict | None = None
     ) -> tuple[StepEstimate, list[PedestrianEstimate]]:
-        """One step; the estimate and its confirmed pedestrians."""
+        """One step (with learned ``priors``, if any); the estimate and its confirmed pedestrians."""
         p = self.parameters
         odometry_input = (
             None
@@ -84,7 +84,7 @@ class ReferenceCore:
         step_input = StepInput(
             from_stamp(detections.header.stamp), odometry_input, messages.detections_input(detections)
         )
-        estimate = self.core.update(step_input)
+        estimate = self.core.update(step_input, priors)
         return estimate, messages.confirmed_pedestrians(estimate, self.core.builder.tracks, p['min_track_detections'])
 
 
@@ -278,7 +278,7 @@ def test_outputs_wait_for_their_subscribers_and_lose_no_step(ros_context, spin_u
     sweeps = simulated_sweeps(seed=1, num_pedestrians=2, ticks=2)
     for sweep in sweeps:
         sender.send(sweep)
-    assert spin_until([], lambda: not backend.pending and len(backend.outbox) == 3)  # stepped, held back
+    assert spin_until([], lambda: not backend.pending and len(backend.outbox.held) == 3)  # stepped, held back
 
     listener = Probe(ros_context, name='listener')  # subscribes to every output only now
     assert spin_until([listener], lambda: listener.all_outputs(3))

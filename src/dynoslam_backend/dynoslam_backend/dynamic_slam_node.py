@@ -18,25 +18,28 @@ the first estimate; the output QoS keeps that many steps (``OUTPUT_DEPTH``) so t
 from __future__ import annotations
 
 import time
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from geometry_msgs.msg import PoseWithCovarianceStamped
+from geometry_msgs.msg import Point, PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.publisher import Publisher
+from rclpy.task import Future
 from visualization_msgs.msg import MarkerArray
 
 from dynoslam_backend import messages
 from dynoslam_backend.forecast import Forecast, cvm_forecast
-from dynoslam_backend.graph import BackendConfig, MotionPrior
+from dynoslam_backend.graph import BackendConfig, MotionPrior, VelocityPrior
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput, StepInput
+from dynoslam_backend.priors import PriorConfig, TrackHistories, track_histories, velocity_priors
 from dynoslam_backend.slam import DynamicSlam, PedestrianEstimate, StepEstimate
-from dynoslam_msgs.msg import AgentStateArray, PredictionArray, RangeBearingArray
+from dynoslam_msgs.msg import AgentHistory, AgentStateArray, PredictionArray, RangeBearingArray
+from dynoslam_msgs.srv import Predict
 from dynoslam_tools.node_runner import run_node
+from dynoslam_tools.outbox import Outbox
 from dynoslam_tools.parameters import declare_defaults
 from dynoslam_tools.prediction_messages import prediction_markers, predictions_message
 from dynoslam_tools.qos import STEP_QOS, reliable
@@ -61,7 +64,39 @@ def backend_config(p: dict[str, Any]) -> BackendConfig:
         max_missed_steps=p['max_missed_steps'],
         initial_pose_std=tuple(p['initial_pose_std']),
         forecast_acceleration_density=p['forecast_acceleration_density'],
+        fallback_velocity_std=p['fallback_velocity_std'],
     )
+
+
+def prior_request(time_ns: int, tracks: TrackHistories, dt: float, samples: int) -> Predict.Request:
+    """A one-step forecast request for the tracked pedestrians (finite history positions only)."""
+    request = Predict.Request(dt=dt, horizon=1, num_samples=samples)
+    request.header = messages.map_header(time_ns)
+    for pedestrian, positions in zip(tracks.ids, tracks.positions, strict=True):
+        finite = positions[np.isfinite(positions).all(axis=1)]
+        request.histories.append(AgentHistory(id=pedestrian, positions=[Point(x=x, y=y) for x, y in finite]))
+    robot = tracks.robot[np.isfinite(tracks.robot).all(axis=1)]
+    request.robot_history = [Point(x=float(x), y=float(y)) for x, y in robot]
+    return request
+
+
+def priors_from_response(
+    response: Predict.Response, tracks: TrackHistories, dt: float, config: PriorConfig
+) -> dict[int, VelocityPrior] | str:
+    """Velocity priors of the answered pedestrians, or why the answer is unusable."""
+    if not response.success:
+        return f'predictor failed: {response.message}'
+    rows = {pedestrian: row for row, pedestrian in enumerate(tracks.ids)}
+    predictions = response.predictions.predictions
+    answered = [p for p in predictions if p.id in rows and len(p.mean) >= 1 and len(p.covariance) >= 4]
+    if not answered:
+        return 'no usable forecast in the answer'
+    ids = [int(p.id) for p in answered]
+    last_two = tracks.positions[[rows[i] for i in ids], -2:]
+    means = np.array([(p.mean[0].x, p.mean[0].y) for p in answered])
+    stochastic = response.predictions.model.endswith('_stochastic')
+    covariances = np.array([np.reshape(p.covariance[:4], (2, 2)) for p in answered]) if stochastic else None
+    return velocity_priors(ids, last_two, means, covariances, dt, config)
 
 
 @dataclass
@@ -97,14 +132,24 @@ class DynamicSlamNode(Node):
         self.last_good_pose = self.initial_pose  # of the last published estimate
         self.odometry: dict[int, OdometryInput | None] = {}  # stamp -> odometry (None: arrived, unusable)
         self.pending: dict[int, PendingSweep] = {}
-        self.outbox: deque[tuple[Any, ...]] = deque(maxlen=OUTPUT_DEPTH)
-        self.publishing = p['publish_after_subscribers'] <= 0
-        self.wait_started = time.monotonic()
+        self.prior_config = PriorConfig(p['learned_velocity_std'], p['learned_min_velocity_std'])
+        self.priors: tuple[int, dict[int, VelocityPrior]] | None = None  # (step stamp they follow, priors)
+        self.predictor = None
+        if self.core.config.motion_prior is MotionPrior.LEARNED:
+            self.predictor = self.create_client(Predict, p['predictor_service'])
 
         self.pose_pub = self.create_publisher(PoseWithCovarianceStamped, 'slam/robot_pose', OUTPUT_QOS)
         self.pedestrians_pub = self.create_publisher(AgentStateArray, 'slam/pedestrians', OUTPUT_QOS)
-        self.predictions_pub = self.create_publisher(PredictionArray, 'predictions', OUTPUT_QOS)
-        self.markers_pub = self.create_publisher(MarkerArray, 'predictions/markers', OUTPUT_QOS)
+        self.forecast_pubs: tuple[Publisher, ...] = ()  # none when motion_predictor publishes the forecasts
+        if p['publish_predictions']:
+            self.forecast_pubs = (
+                self.create_publisher(PredictionArray, 'predictions', OUTPUT_QOS),
+                self.create_publisher(MarkerArray, 'predictions/markers', OUTPUT_QOS),
+            )
+        self.outbox = Outbox(
+            self.output_publishers(), p['publish_after_subscribers'], p['publish_timeout'], OUTPUT_DEPTH,
+            self.get_logger().warning,
+        )
         self.create_subscription(Odometry, 'odom', self.on_odometry, STEP_QOS)
         self.create_subscription(RangeBearingArray, 'detections', self.on_detections, STEP_QOS)
         self.create_timer(CHECK_PERIOD_S, self.on_check, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -182,8 +227,7 @@ class DynamicSlamNode(Node):
     def on_check(self) -> None:
         """Wall-clock tick: run sweeps whose odometry timed out; start publishing once subscribed."""
         self.run_ready_steps()
-        if not self.publishing:
-            self.flush_when_subscribed()
+        self.outbox.check()
 
     def ready(self, stamp: int, sweep: PendingSweep) -> bool:
         """The sweep has its odometry (or needs none), or has waited long enough."""
@@ -200,15 +244,15 @@ class DynamicSlamNode(Node):
             if not self.ready(stamp, self.pending[stamp]):
                 return
             sweep = self.pending.pop(stamp)
-            self.run_step(StepInput(stamp, self.odometry.get(stamp), sweep.detections))
+            self.run_step(StepInput(stamp, self.odometry.get(stamp), sweep.detections), self.current_priors())
             for used in [s for s in self.odometry if s <= stamp and not self.jumped_back(s)]:
                 del self.odometry[used]
 
-    def run_step(self, step_input: StepInput) -> None:
+    def run_step(self, step_input: StepInput, priors: dict[int, VelocityPrior]) -> None:
         """One core update and its outputs; a failure or a non-finite estimate restarts the graph, the node goes on."""
         previous_ns = self.core.time_ns
         try:
-            estimate = self.core.update(step_input)
+            estimate = self.core.update(step_input, priors)
         except Exception as error:  # the node must survive any failure of the core
             self.restart_core(f'step at {step_input.time_ns * 1e-9:.3f} s failed ({error!r})')
             return
@@ -219,7 +263,42 @@ class DynamicSlamNode(Node):
             return
         self.last_good_pose = tuple(float(v) for v in estimate.robot_pose)
         step_dt = 0.0 if previous_ns is None else (estimate.time_ns - previous_ns) * 1e-9
-        self.publish(self.output_messages(estimate, step_dt))
+        self.outbox.publish(self.output_messages(estimate, step_dt))
+        self.request_priors(estimate)
+
+    def current_priors(self) -> dict[int, VelocityPrior]:
+        """The learned priors forecast from the last step, or none (the graph's CVM fallback), with a warning."""
+        if self.predictor is None or self.core.time_ns is None:
+            return {}
+        if self.priors is None or self.priors[0] != self.core.time_ns:
+            self.warn('no learned priors from the predictor for this step (missing or late): CVM fallback')
+            return {}
+        return self.priors[1]
+
+    def request_priors(self, estimate: StepEstimate) -> None:
+        """Ask the predictor, without waiting, for the priors of the next step."""
+        if self.predictor is None:
+            return
+        tracks = track_histories(self.core, estimate, self.params['prior_history_steps'])
+        if tracks is None:
+            return
+        if not self.predictor.service_is_ready():
+            self.warn(f'predictor service {self.params["predictor_service"]} unavailable: CVM fallback')
+            return
+        request = prior_request(estimate.time_ns, tracks, self.params['forecast_dt'], self.params['prior_samples'])
+        future = self.predictor.call_async(request)
+        future.add_done_callback(lambda done: self.on_priors(done, estimate.time_ns, tracks))
+
+    def on_priors(self, future: Future, time_ns: int, tracks: TrackHistories) -> None:
+        """Keep the answer's priors for the step after ``time_ns``; an unusable answer is logged and dropped."""
+        try:
+            result = priors_from_response(future.result(), tracks, self.params['forecast_dt'], self.prior_config)
+        except Exception as error:  # a broken answer must not stop the backend
+            result = f'unreadable answer ({error!r})'
+        if isinstance(result, str):
+            self.warn(f'predictor answer for {time_ns * 1e-9:.3f} s dropped: {result}')
+            return
+        self.priors = (time_ns, result)
 
     def restart_core(self, reason: str) -> None:
         """After a failure: a fresh graph at the last good pose (the initial pose if there is none)."""
@@ -230,10 +309,12 @@ class DynamicSlamNode(Node):
         """Pose, confirmed pedestrians, their forecasts and the forecast markers of one step."""
         tracks = self.core.builder.tracks
         confirmed = messages.confirmed_pedestrians(estimate, tracks, self.params['min_track_detections'])
+        outputs = (messages.robot_pose_message(estimate), messages.pedestrians_message(estimate.time_ns, confirmed))
+        if not self.forecast_pubs:
+            return outputs
         forecasts = self.forecasts(confirmed, step_dt)
         return (
-            messages.robot_pose_message(estimate),
-            messages.pedestrians_message(estimate.time_ns, confirmed),
+            *outputs,
             predictions_message(estimate.time_ns, PREDICTION_MODEL, forecasts),
             prediction_markers(estimate.time_ns, forecasts),
         )
@@ -247,34 +328,9 @@ class DynamicSlamNode(Node):
             f for f in candidates if f is not None and np.isfinite(f.means).all() and np.isfinite(f.covariances).all()
         ]
 
-    def publish(self, outputs: tuple[Any, ...]) -> None:
-        """Publish one step's messages, or hold them back until the subscribers are there."""
-        self.outbox.append(outputs)
-        if not self.publishing:
-            self.flush_when_subscribed()
-        else:
-            self.flush()
-
     def output_publishers(self) -> tuple[Publisher, ...]:
         """In the order of :meth:`output_messages`."""
-        return self.pose_pub, self.pedestrians_pub, self.predictions_pub, self.markers_pub
-
-    def flush_when_subscribed(self) -> None:
-        """Start publishing once every output has the wanted subscribers, or after the timeout."""
-        wanted = self.params['publish_after_subscribers']
-        if all(pub.get_subscription_count() >= wanted for pub in self.output_publishers()):
-            self.publishing = True
-        elif time.monotonic() - self.wait_started > self.params['publish_timeout']:
-            self.get_logger().warning(f'publishing without {wanted} subscriber(s) on every output')
-            self.publishing = True
-        if self.publishing:
-            self.flush()
-
-    def flush(self) -> None:
-        """Publish everything held back, oldest first."""
-        while self.outbox:
-            for publisher, message in zip(self.output_publishers(), self.outbox.popleft(), strict=True):
-                publisher.publish(message)
+        return self.pose_pub, self.pedestrians_pub, *self.forecast_pubs
 
 
 def main(args: list[str] | None = None) -> int:

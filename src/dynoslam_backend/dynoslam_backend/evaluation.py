@@ -6,20 +6,26 @@ exists), then estimated under both protocols:
 - windowed: consecutive windows of W steps, each anchored at the true pose of its first step and solved
   exactly; metrics averaged over windows (the reference's Table I protocol);
 - online: one pass of the sliding-window smoother; the estimate of step t taken when t is the newest
-  (filtered) and when t leaves the window (smoothed), CVM forecasts from the filtered estimates.
+  (filtered) and when t leaves the window (smoothed), forecasts from the filtered estimates by a
+  ``Forecaster`` (CVM here; the predictor package supplies learned ones, which also give the next step's
+  velocity priors of ``MotionPrior.LEARNED``).
+
+A recording is simulated here (the simulator's go-to-goal controller drives) unless a ``load_recording``
+function supplies it (the predictor package reads the dataset's MPC-driven episodes).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import gtsam
 import numpy as np
 
 from dynoslam_backend.forecast import cvm_forecast
-from dynoslam_backend.graph import BackendConfig
+from dynoslam_backend.graph import BackendConfig, VelocityPrior
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput, StepInput
 from dynoslam_backend.slam import DynamicSlam, StepEstimate
 from dynoslam_backend.windowed import solve_window
@@ -42,6 +48,36 @@ class EvaluationConfig:
     num_pedestrians: int | None = None  # None: uniform 1..15
     forecast_horizon: int = 20
     protocols: tuple[str, ...] = ('windowed', 'online')
+
+
+@dataclass(frozen=True)
+class StepForecasts:
+    """A forecaster's output after one step: forecasts, and the velocity priors of the next step."""
+
+    forecasts: dict[int, tuple[np.ndarray, np.ndarray]]  # pedestrian -> means (T, 2), covariances (T, 2, 2)
+    velocity_priors: dict[int, VelocityPrior] = field(default_factory=dict)
+
+
+class Forecaster(Protocol):
+    """Forecasts of the tracked pedestrians from the backend's own estimates (never from ground truth)."""
+
+    def __call__(self, slam: DynamicSlam, estimate: StepEstimate, step_dt: float) -> StepForecasts: ...
+
+
+@dataclass(frozen=True)
+class CvmForecaster:
+    """The backend's CVM forecast with propagated covariance; no learned priors."""
+
+    horizon: int
+    acceleration_density: float
+
+    def __call__(self, slam: DynamicSlam, estimate: StepEstimate, step_dt: float) -> StepForecasts:
+        forecasts = {}
+        for pedestrian in estimate.pedestrians:
+            forecast = cvm_forecast(pedestrian, self.horizon, step_dt, self.acceleration_density, step_dt)
+            if forecast is not None:
+                forecasts[pedestrian.pedestrian] = (forecast.means, forecast.covariances)
+        return StepForecasts(forecasts)
 
 
 @dataclass(frozen=True)
@@ -130,7 +166,8 @@ def _forecast_metrics(predicted: list[np.ndarray], covariances: list[np.ndarray]
     result = metrics.prediction_errors(predicted_arr, true_arr, HORIZONS)
     for horizon in HORIZONS:
         known = np.isfinite(true_arr[:, horizon - 1]).all(axis=1)
-        if known.any() and len(cov_arr):
+        definite = len(cov_arr) and (np.linalg.eigvalsh(cov_arr[:, horizon - 1]) > 0.0).all()
+        if known.any() and definite:  # a deterministic forecast (zero covariance) has no calibration
             calibration = metrics.coverage_and_nll(
                 predicted_arr[known, horizon - 1], cov_arr[known, horizon - 1], true_arr[known, horizon - 1]
             )
@@ -146,17 +183,21 @@ def _future(recording: Recording, step: int, pedestrian: int, horizon: int) -> n
     return future
 
 
-def evaluate_online(recording: Recording, config: EvaluationConfig) -> dict[str, object]:
-    """Filtered and smoothed accuracy, consistency (NEES), CVM forecasts and update latency."""
+def evaluate_online(
+    recording: Recording, config: EvaluationConfig, forecaster: Forecaster | None = None
+) -> dict[str, object]:
+    """Filtered and smoothed accuracy, consistency (NEES), forecasts (CVM by default) and update latency."""
     backend = config.backend
+    forecaster = forecaster or CvmForecaster(config.forecast_horizon, backend.forecast_acceleration_density)
     slam = DynamicSlam(backend, recording.truth[0].robot_pose, keep_retired=True)
     filtered, smoothed = _Pairs(), _Pairs()
     detected_at: list[set[int]] = []
-    robot_nees, pedestrian_nees, latencies = [], [], []
+    robot_nees, pedestrian_nees, latencies, forecast_latencies = [], [], [], []
     predicted, covariances, true_future = [], [], []
+    priors: dict[int, VelocityPrior] = {}
     for step, (step_input, truth) in enumerate(zip(recording.inputs, recording.truth, strict=True)):
         start = time.perf_counter()
-        estimate = slam.update(step_input)
+        estimate = slam.update(step_input, priors)
         latencies.append(time.perf_counter() - start)
         detected_at.append({p.pedestrian for p in estimate.pedestrians if p.detected})
         filtered.add(
@@ -166,7 +207,12 @@ def evaluate_online(recording: Recording, config: EvaluationConfig) -> dict[str,
             metrics.nees(_pose_error(estimate.robot_pose, truth.robot_pose)[None], estimate.robot_covariance[None])[0]
         )
         pedestrian_nees.extend(_pedestrian_nees(estimate, truth))
-        _collect_forecasts(recording, step, estimate, config, predicted, covariances, true_future)
+        step_dt = 0.1 if step == 0 else (step_input.time_ns - recording.inputs[step - 1].time_ns) * 1e-9
+        start = time.perf_counter()
+        step_forecasts = forecaster(slam, estimate, step_dt)
+        forecast_latencies.append(time.perf_counter() - start)
+        priors = step_forecasts.velocity_priors
+        _collect_forecasts(recording, step, estimate, step_forecasts, predicted, covariances, true_future)
         for retired, pose, positions in slam.pop_retired():
             smoothed.add(pose, recording.truth[retired], positions, detected_at[retired])
     for retired, pose, positions in slam.window():
@@ -180,6 +226,7 @@ def evaluate_online(recording: Recording, config: EvaluationConfig) -> dict[str,
         'online_pedestrian_nees': float(np.mean(pedestrian_nees)) if pedestrian_nees else float('nan'),
         'online_pedestrian_nees_count': len(pedestrian_nees),
         'update_latencies_s': latencies,
+        'forecast_latencies_s': forecast_latencies,
     }
 
 
@@ -198,26 +245,22 @@ def _collect_forecasts(
     recording: Recording,
     step: int,
     estimate: StepEstimate,
-    config: EvaluationConfig,
+    step_forecasts: StepForecasts,
     predicted: list,
     covariances: list,
     true_future: list,
 ) -> None:
-    """CVM forecasts of every detected, estimated pedestrian with a velocity, against the true future."""
+    """The forecasts of every detected pedestrian, against the true future."""
     if step + 1 >= len(recording.truth):
         return
-    step_dt = 0.1 if step == 0 else (recording.inputs[step].time_ns - recording.inputs[step - 1].time_ns) * 1e-9
     truth = recording.truth[step]
     for pedestrian in estimate.pedestrians:
-        if not pedestrian.detected or _true_position(truth, pedestrian.pedestrian) is None:
+        forecast = step_forecasts.forecasts.get(pedestrian.pedestrian)
+        if forecast is None or not pedestrian.detected or _true_position(truth, pedestrian.pedestrian) is None:
             continue
-        forecast = cvm_forecast(
-            pedestrian, config.forecast_horizon, step_dt, config.backend.forecast_acceleration_density, step_dt
-        )
-        if forecast is not None:
-            predicted.append(forecast.means)
-            covariances.append(forecast.covariances)
-            true_future.append(_future(recording, step, pedestrian.pedestrian, config.forecast_horizon))
+        predicted.append(forecast[0])
+        covariances.append(forecast[1])
+        true_future.append(_future(recording, step, pedestrian.pedestrian, len(forecast[0])))
 
 
 def evaluate_windowed(recording: Recording, config: EvaluationConfig) -> dict[str, object]:
@@ -253,9 +296,17 @@ def evaluate_windowed(recording: Recording, config: EvaluationConfig) -> dict[st
     return result
 
 
-def evaluate_episode(seed: int, config: EvaluationConfig) -> dict[str, object]:
-    """Simulate one seeded episode and evaluate it under the configured protocols."""
-    recording = simulate(seed, config)
+def evaluate_episode(
+    seed: int,
+    config: EvaluationConfig,
+    make_forecaster: Callable[[], Forecaster] | None = None,
+    load_recording: Callable[[int], Recording] | None = None,
+) -> dict[str, object]:
+    """Simulate (or load) one seeded episode and evaluate it under the configured protocols.
+
+    ``make_forecaster`` builds the online protocol's forecaster in the worker process (default CVM).
+    """
+    recording = simulate(seed, config) if load_recording is None else load_recording(seed)
     result: dict[str, object] = {
         'seed': seed,
         'steps': len(recording.inputs),
@@ -264,7 +315,7 @@ def evaluate_episode(seed: int, config: EvaluationConfig) -> dict[str, object]:
     if 'windowed' in config.protocols:
         result.update(evaluate_windowed(recording, config))
     if 'online' in config.protocols:
-        result.update(evaluate_online(recording, config))
+        result.update(evaluate_online(recording, config, make_forecaster() if make_forecaster else None))
     return result
 
 
@@ -281,7 +332,7 @@ def summarize(results: list[dict[str, object]], backend: BackendConfig) -> dict[
             pooled = float(np.nansum([float(r[key]) * c for r, c in zip(results, counts, strict=True)]) / sum(counts))
             summary[f'{key}_pooled'] = pooled
             summary[f'{key}_bounds95'] = list(metrics.average_nees_bounds(dof, sum(counts)))
-    for key in ('update_latencies_s', 'window_solve_s'):
+    for key in ('update_latencies_s', 'forecast_latencies_s', 'window_solve_s'):
         pooled = np.concatenate([np.asarray(r[key]) for r in results if key in r] or [np.zeros(0)])
         if len(pooled):
             summary[key.removesuffix('_s') + '_ms'] = {

@@ -5,7 +5,11 @@
 - CVM prior: velocity nodes with ``BetweenFactorPoint2(v_{i-1}, v_i, 0, sigma_a dt)`` and the linear
   kinematic relation p_i = p_{i-1} + v_i dt as a ``JacobianFactor`` in a ``LinearContainerFactor`` (exact
   for a linear relation; evaluated in C++);
-- learned displacement prior: ``BetweenFactorPoint2(p_{i-1}, p_i, mu dt, Sigma dt^2)``.
+- learned prior: the predicted correction to constant velocity, p_i - 2 p_{i-1} + p_{i-2} ~ N(mu dt - d, Sigma dt^2)
+  with d the estimated displacement p_{i-1} - p_{i-2} the forecast started from, a linear ``JacobianFactor``
+  in a ``LinearContainerFactor`` (the second difference stays a relation between variables: a prior frozen
+  to the estimates, p_i - p_{i-1} ~ N(mu dt, .), would feed the estimates back as measurements and drift);
+  for a track's second position, ``BetweenFactorPoint2(p_{i-1}, p_i, mu dt, Sigma dt^2)``.
 """
 
 from __future__ import annotations
@@ -65,6 +69,21 @@ def kinematic_factor(
 def velocity_random_walk(previous: int, current: int, std: float) -> gtsam.BetweenFactorPoint2:
     """Constant velocity up to a white-noise acceleration: v_i - v_{i-1} ~ N(0, std^2 I)."""
     return gtsam.BetweenFactorPoint2(previous, current, _ZERO2, gtsam.noiseModel.Isotropic.Sigma(2, std))
+
+
+def second_difference_factor(
+    before: int, previous: int, current: int, correction: np.ndarray, covariance: np.ndarray
+) -> gtsam.LinearContainerFactor:
+    """p_i - 2 p_{i-1} + p_{i-2} ~ N(correction, covariance): a learned deviation from constant velocity."""
+    eye = np.eye(2)
+    jacobian = gtsam.JacobianFactor(
+        before, eye, previous, -2.0 * eye, current, eye, np.asarray(correction, dtype=float),
+        gtsam.noiseModel.Gaussian.Covariance(np.asarray(covariance, dtype=float)),
+    )
+    origin = gtsam.Values()
+    for key in (before, previous, current):
+        origin.insert(key, _ZERO2)
+    return gtsam.LinearContainerFactor(jacobian, origin)
 
 
 def displacement_factor(

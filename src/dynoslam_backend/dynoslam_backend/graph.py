@@ -29,10 +29,16 @@ class MotionPrior(enum.Enum):
 
 @dataclass(frozen=True)
 class VelocityPrior:
-    """A predicted velocity for the interval ending at the current step (world frame)."""
+    """A predicted velocity for the interval ending at the current step (world frame).
+
+    ``baseline`` is the constant-velocity prediction from the same estimates the forecast started from:
+    the graph applies the difference mean - baseline as a correction to constant velocity (a second
+    difference of the positions), so the estimates are never fed back as measurements.
+    """
 
     mean: np.ndarray  # (2,) [m/s]
     covariance: np.ndarray  # (2, 2) [(m/s)^2]
+    baseline: np.ndarray | None = None  # (2,) [m/s]; None: the mean is a plain displacement prior
 
 
 @dataclass(frozen=True)
@@ -186,11 +192,7 @@ class GraphBuilder:
             self._add_cvm(new, step, dt, track, last_position, previous)
         elif prior is MotionPrior.LEARNED and track.length >= 2:
             velocity = velocity_priors.get(pedestrian) or self._fallback_velocity(pedestrian, step, dt, previous)
-            new.factors.add(
-                factors.displacement_factor(
-                    position_key(pedestrian, step - 1), current, velocity.mean, velocity.covariance, dt
-                )
-            )
+            new.factors.add(self._learned_factor(pedestrian, step, dt, velocity, previous))
             _set_prediction(new.values, current, last_position + velocity.mean * dt)
         if not detected:
             new.pedestrians.append(pedestrian)
@@ -222,12 +224,25 @@ class GraphBuilder:
         )
         track.has_velocity = True
 
+    @staticmethod
+    def _learned_factor(
+        pedestrian: int, step: int, dt: float, velocity: VelocityPrior, previous: gtsam.Values
+    ) -> gtsam.NonlinearFactor:
+        """The learned prior as a correction to constant velocity, or a displacement for a track's second step."""
+        before, last = position_key(pedestrian, step - 2), position_key(pedestrian, step - 1)
+        current = position_key(pedestrian, step)
+        if velocity.baseline is None or not previous.exists(before):
+            return factors.displacement_factor(last, current, velocity.mean, velocity.covariance, dt)
+        return factors.second_difference_factor(
+            before, last, current, (velocity.mean - velocity.baseline) * dt, velocity.covariance * dt * dt
+        )
+
     def _fallback_velocity(self, pedestrian: int, step: int, dt: float, previous: gtsam.Values) -> VelocityPrior:
         """CVM from the estimates when the learned prior has nothing for this pedestrian."""
         before = position_key(pedestrian, step - 2)
         last = previous.atPoint2(position_key(pedestrian, step - 1))
         mean = (last - previous.atPoint2(before)) / dt if previous.exists(before) else np.zeros(2)
-        return VelocityPrior(mean, np.eye(2) * self.config.fallback_velocity_std**2)
+        return VelocityPrior(mean, np.eye(2) * self.config.fallback_velocity_std**2, mean)
 
 
 def _set_prediction(values: gtsam.Values, key: int, predicted: np.ndarray) -> None:

@@ -166,8 +166,7 @@ class DynamicSlam:
             self.retired += [(step, *self._step_from(everything, step)) for step in self.keys_at if step < first]
         removed = gtsam.NonlinearFactorGraph()
         removed.push_back(self.anchor)
-        for step in [s for s in self.factors_at if s <= first]:
-            removed.push_back(self.factors_at[step])
+        factors = self._split_factors(first, removed)
         ordering = gtsam.Ordering()
         for step in sorted(s for s in self.keys_at if s < first):
             for key in self.keys_at[step]:
@@ -178,7 +177,6 @@ class DynamicSlam:
             if (factor := marginal.at(index)) is not None:
                 anchor.add(gtsam.LinearContainerFactor(factor, everything))
         kept = {s: k for s, k in self.keys_at.items() if s >= first}
-        factors = {s: f for s, f in self.factors_at.items() if s > first}
         pedestrians = {s: p for s, p in self.pedestrians_at.items() if s >= first}
         self._new_smoother()
         self.keys_at, self.factors_at, self.pedestrians_at, self.anchor = kept, factors, pedestrians, anchor
@@ -195,6 +193,26 @@ class DynamicSlam:
         params = gtsam.ISAM2UpdateParams()
         params.constrainedKeys = groups
         self.smoother.update(graph, values, params)
+
+    def _split_factors(self, first: int, removed: gtsam.NonlinearFactorGraph) -> dict[int, gtsam.NonlinearFactorGraph]:
+        """Add to ``removed`` every factor touching a step before ``first``; return the others by step.
+
+        A factor of step s may reach back two steps (the learned prior's second difference), so a kept
+        step can hold one.
+        """
+        step_of = {key: s for s, keys in self.keys_at.items() for key in keys}
+        kept: dict[int, gtsam.NonlinearFactorGraph] = {}
+        for step, graph in self.factors_at.items():
+            if step <= first:
+                removed.push_back(graph)
+                continue
+            kept[step] = gtsam.NonlinearFactorGraph()
+            for index in range(graph.size()):
+                factor = graph.at(index)
+                if factor is not None:
+                    old = any(step_of.get(key, first) < first for key in factor.keys())  # noqa: SIM118 (not a dict)
+                    (removed if old else kept[step]).add(factor)
+        return kept
 
     def _step_from(self, values: gtsam.Values, step: int) -> tuple[np.ndarray, dict[int, np.ndarray]]:
         """Robot pose and pedestrian positions of ``step`` in ``values``."""

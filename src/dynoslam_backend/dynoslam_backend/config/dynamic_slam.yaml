@@ -3,7 +3,7 @@
 dynamic_slam:
   ros__parameters:
     window_steps: 20                 # sliding window of the smoother [steps]
-    motion_prior: cvm                # pedestrian motion prior: none | cvm
+    motion_prior: cvm                # pedestrian motion prior: none | cvm | learned (from predictor_service)
     acceleration_std: 1.5            # [m/s^2] CVM white-noise acceleration
     huber_k: 0.0                     # > 0: Huber-robust detections with this threshold [sigmas]
     max_missed_steps: 5              # track a pedestrian through this many missed detections
@@ -12,9 +12,16 @@ dynamic_slam:
     fallback_odom_speed_std: 0.05    # [m/s] sigma of v when the odometry's twist covariance[0] is 0
     fallback_odom_angular_speed_std: 0.05  # [rad/s] sigma of omega when twist covariance[35] is 0
     min_track_detections: 2          # publish only pedestrians detected at least this often
+    publish_predictions: true        # CVM forecasts on `predictions` (false when motion_predictor publishes them)
     forecast_horizon: 20             # CVM forecast on `predictions` [steps]
     forecast_dt: 0.1                 # [s] between forecast steps
     forecast_acceleration_density: 0.3  # [m^2/s^3] forecast white-noise acceleration q
+    predictor_service: predict       # learned prior: the Predict service asked after every step (never awaited)
+    prior_history_steps: 8           # learned prior: positions of history sent per pedestrian
+    prior_samples: 32                # learned prior: Monte-Carlo samples asked of a stochastic model
+    learned_velocity_std: 0.15       # [m/s] learned prior: sigma of a deterministic model's velocity
+    learned_min_velocity_std: 0.05   # [m/s] learned prior: floor of a stochastic model's velocity sigmas
+    fallback_velocity_std: 0.5       # [m/s] learned prior missing for a pedestrian: CVM guess with this sigma
     odom_timeout: 0.3                # [s wall] detections wait this long for their odometry, then step without it
     time_jump_reset: 1.0             # [s] a stamp this much older than the last step resets the graph (bag loop)
     publish_after_subscribers: 0     # hold the outputs until each output topic has this many subscribers ...

@@ -1,0 +1,47 @@
+"""Outputs held back until their subscribers are there, so a recorder started alongside loses nothing."""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from rclpy.publisher import Publisher
+
+
+class Outbox:
+    """Publishes each step's messages on ``publishers`` (in order), once every publisher has ``wanted``
+    subscribers or ``timeout_s`` of wall time has passed (then with a warning); until then, up to ``depth``
+    steps are held."""
+
+    def __init__(
+        self,
+        publishers: Sequence[Publisher],
+        wanted: int,
+        timeout_s: float,
+        depth: int,
+        warn: Callable[[str], None],
+    ) -> None:
+        self.publishers = tuple(publishers)
+        self.wanted, self.timeout_s, self.warn = wanted, timeout_s, warn
+        self.held: deque[tuple[Any, ...]] = deque(maxlen=depth)
+        self.open = wanted <= 0
+        self.started = time.monotonic()
+
+    def publish(self, messages: tuple[Any, ...]) -> None:
+        """One step's messages, one per publisher."""
+        self.held.append(messages)
+        self.check()
+
+    def check(self) -> None:
+        """Open once subscribed (or timed out) and publish everything held, oldest first."""
+        if not self.open:
+            if all(p.get_subscription_count() >= self.wanted for p in self.publishers):
+                self.open = True
+            elif time.monotonic() - self.started > self.timeout_s:
+                self.warn(f'publishing without {self.wanted} subscriber(s) on every output')
+                self.open = True
+        while self.open and self.held:
+            for publisher, message in zip(self.publishers, self.held.popleft(), strict=True):
+                publisher.publish(message)
