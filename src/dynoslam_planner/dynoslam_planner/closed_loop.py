@@ -2,8 +2,10 @@
 
 Everything runs in-process on seeded episodes of the reference scenario. Perception ``ground_truth`` feeds
 the planner the true robot pose and the true states of the pedestrians within sensor range; ``slam`` feeds
-it the backend's filtered estimates. Forecasts: ``none`` holds every pedestrian where it is now (with its
-position covariance); ``cvm`` is the backend's constant-velocity forecast with propagated covariance.
+it the backend's filtered estimates (``perceived_goal_reached`` counts the episodes where the perceived pose
+reached the goal: with SLAM, the gap to ``success`` is localisation drift). Forecasts: ``none`` holds every
+pedestrian where it is now (with its position covariance); ``cvm`` is the backend's constant-velocity
+forecast with propagated covariance.
 """
 
 from __future__ import annotations
@@ -84,6 +86,7 @@ def run_episode(seed: int, config: ClosedLoopConfig) -> dict[str, object]:
     observation, odometry = sim.observe(), None
     command = (0.0, 0.0)
     distances, solve_times, fallbacks, path = [], [], 0, [np.array(scenario.robot_start[:2])]
+    believed_at_goal = False  # the perceived pose was within the goal radius (SLAM drift shows here)
     while True:
         truth = observation.ground_truth
         distances.append(_closest(truth))
@@ -101,6 +104,7 @@ def run_episode(seed: int, config: ClosedLoopConfig) -> dict[str, object]:
             )
             estimate = slam.update(StepInput(observation.time_ns, measured, detections_input(observation.detections)))
             pose, pedestrians = estimate.robot_pose, [p for p in estimate.pedestrians if p.detected]
+        believed_at_goal |= bool(np.hypot(*(pose[:2] - scenario.robot_goal)) < sim.config.goal_radius)
         plan = planner.plan(pose, scenario.robot_goal, _obstacles(pedestrians, config, dt), command)
         solve_times.append(plan.solve_time_s)
         fallbacks += plan.status != 'optimal'
@@ -114,6 +118,7 @@ def run_episode(seed: int, config: ClosedLoopConfig) -> dict[str, object]:
         'seed': seed,
         'pedestrians': scenario.num_pedestrians,
         'success': float(success),
+        'perceived_goal_reached': float(believed_at_goal or success),
         'collision': float(minimum < config.collision_distance),
         'near_miss': float(minimum < config.near_miss_distance),
         'min_distance': minimum,
@@ -134,7 +139,8 @@ def _closest(truth: GroundTruth) -> float:
 def summarize(results: list[dict[str, object]]) -> dict[str, object]:
     """Rates over episodes, distance statistics and pooled planner latency."""
     summary: dict[str, object] = {'episodes': len(results)}
-    for key in ('success', 'collision', 'near_miss', 'time_to_goal', 'path_length', 'fallbacks'):
+    rates = ('success', 'perceived_goal_reached', 'collision', 'near_miss')
+    for key in (*rates, 'time_to_goal', 'path_length', 'fallbacks'):
         mean, low, high = metrics.mean_confidence_interval([float(r[key]) for r in results])
         summary[key] = {'mean': mean, 'ci95': [low, high]}
     minimum = np.array([float(r['min_distance']) for r in results])
