@@ -12,6 +12,11 @@
   <exec_depend>dynoslam_tools</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-torch</exec_depend>
+  <exec_depend>python3-pyarrow</exec_depend>
+  <exec_depend>dynoslam_sim</exec_depend>
+  <exec_depend>dynoslam_planner</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>visualization_msgs</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

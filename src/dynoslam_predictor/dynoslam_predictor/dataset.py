@@ -35,10 +35,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from dynoslam_backend.evaluation import Recording
+from dynoslam_backend.inputs import DetectionsInput, OdometryInput, StepInput
 from dynoslam_planner.closed_loop import ClosedLoopConfig, _obstacles, _true_pedestrians
 from dynoslam_planner.mpc import MpcPlanner, PlannerConfig
 from dynoslam_predictor.interface import Trajectories
 from dynoslam_sim.scenario import ScenarioConfig, generate_scenario
+from dynoslam_sim.sensors import SensorConfig
 from dynoslam_sim.simulation import GroundTruth, Observation, Simulation, SimulationConfig, Status
 
 LOG = logging.getLogger(__name__)
@@ -47,6 +50,7 @@ FORMAT_VERSION = 1
 TABLES = ('agents', 'detections')
 SPLITS = ('train', 'test')
 METADATA_KEY = b'dynoslam.episode'
+STREAM_DEGRADED = 101  # random stream of the detections dropped by load_recording's degraded sensing
 """Parquet key-value metadata of an agents file: JSON with the episode's seed, status and robot goal."""
 
 CONFIG = ClosedLoopConfig(perception='ground_truth', predictor='cvm')
@@ -343,6 +347,48 @@ def _trajectories(table: pa.Table, dt: float) -> Trajectories:
     robot_positions = np.full((steps, 2), np.nan)
     robot_positions[step[robot]] = xy[robot]
     return Trajectories(positions, ids, dt, robot_positions)
+
+
+def load_recording(directory: Path, seed: int, sensors: SensorConfig | None = None) -> Recording:
+    """Episode ``seed`` as the backend evaluation's input and truth.
+
+    A narrower ``sensors.field_of_view`` or a ``miss_probability`` > 0 drops recorded detections (seeded by
+    the episode), which degrades the recorded full sensing the way the simulator's sensor would.
+    """
+    sensors = sensors or SensorConfig()
+    table = pq.read_table(episode_path(directory, 'agents', seed))
+    detections = pq.read_table(episode_path(directory, 'detections', seed))
+    columns = {name: table[name].to_numpy() for name in table.column_names}
+    found = {name: detections[name].to_numpy() for name in ('step', 'agent_id', 'range', 'bearing')}
+    keep = np.abs(found['bearing']) <= 0.5 * sensors.field_of_view + 1e-12
+    keep &= np.random.default_rng([seed, STREAM_DEGRADED]).random(len(keep)) >= sensors.miss_probability
+    inputs, truth, turn = [], [], 0.0
+    for step in range(int(columns['step'].max()) + 1):
+        rows = np.flatnonzero(columns['step'] == step)
+        robot, pedestrians = rows[columns['agent_id'][rows] == 0][0], rows[columns['agent_id'][rows] != 0]
+        odometry = None
+        if step > 0:
+            odometry = OdometryInput(
+                float(columns['odometry_speed'][robot]), float(columns['odometry_angular_speed'][robot]),
+                sensors.speed_std, sensors.angular_speed_std,
+            )
+        seen = np.flatnonzero((found['step'] == step) & keep)
+        count = len(seen)
+        inputs.append(StepInput(
+            round(float(columns['time'][robot]) * 1e9), odometry,
+            DetectionsInput(found['agent_id'][seen].astype(np.int64), found['range'][seen], found['bearing'][seen],
+                            np.full(count, sensors.range_std), np.full(count, sensors.bearing_std)),
+        ))
+        truth.append(GroundTruth(
+            (float(columns['x'][robot]), float(columns['y'][robot]), float(columns['heading'][robot])),
+            (float(columns['vx'][robot]), float(columns['vy'][robot]), turn),
+            columns['agent_id'][pedestrians].astype(np.int64),
+            np.column_stack((columns['x'][pedestrians], columns['y'][pedestrians])),
+            np.column_stack((columns['vx'][pedestrians], columns['vy'][pedestrians])),
+            columns['heading'][pedestrians],
+        ))
+        turn = float(np.nan_to_num(columns['command_angular_speed'][robot]))  # applied until the next step
+    return Recording(seed, inputs, truth)
 
 
 # -- command line --------------------------------------------------------------------------------------------

@@ -9,7 +9,7 @@ scene: the evaluated pedestrians are not marked in the ``History``.
 from __future__ import annotations
 
 import argparse
-import importlib
+import functools
 import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
@@ -240,28 +240,36 @@ def _cvm_factory(fold: str, train: list[Trajectories], val: list[Trajectories]) 
     return CvmPredictor(velocity_steps=1)
 
 
-def _learned_function(model: str, module: str, function: str) -> Callable[..., Predictor]:
-    """``dynoslam_predictor.<module>.<function>``, or SystemExit saying what --model needs."""
-    try:
-        return getattr(importlib.import_module(f'dynoslam_predictor.{module}'), function)
-    except (ImportError, AttributeError) as exc:
-        raise SystemExit(f'error: --model {model} needs dynoslam_predictor.{module}.{function} ({exc})') from exc
+def train_fold(
+    model: str, fold: str, train: list[Trajectories], val: list[Trajectories], seed: int, minutes: float
+) -> Predictor:
+    """``model`` trained on one fold's scenes for at most ``minutes`` (8 observed, 12 predicted steps)."""
+    from dynoslam_predictor.models import predictor_from_state
+    from dynoslam_predictor.training import TrainingConfig
+    from dynoslam_predictor.training import train as fit
+
+    config = TrainingConfig(
+        history=OBSERVED - 1, horizon=PREDICTED, metric_times=(DT * PREDICTED / 2, DT * PREDICTED), max_minutes=minutes
+    )
+    print(f'[ethucy] fold {fold}: training {model} on {len(train)} scenes for at most {minutes} min', file=sys.stderr)
+    predictor, card = fit(model.removesuffix('_stochastic'), train, val, seed, config)
+    return predictor_from_state(card, predictor.net.state_dict(), stochastic=model.endswith('_stochastic'))
 
 
-def predictor_factory(model: str, train: bool, seed: int = 0) -> PredictorFactory:
+def predictor_factory(model: str, train: bool, seed: int = 0, minutes: float = 4.0) -> PredictorFactory:
     """CVM; a learned model trained per fold (``train``) or loaded from its shipped per-fold weights."""
     if model == 'cvm':
         return _cvm_factory
     if train:
-        fit = _learned_function(model, 'training', 'train_predictor')
-        return lambda fold, train_scenes, val_scenes: fit(model, train_scenes, val_scenes, seed=seed)
-    load = _learned_function(model, 'models', 'load_predictor')
+        return functools.partial(train_fold, model, seed=seed, minutes=minutes)
 
     def shipped(fold: str, train_scenes: list[Trajectories], val_scenes: list[Trajectories]) -> Predictor:
+        from dynoslam_predictor.models import load_predictor
+
         directory = weights_dir(fold)
         if not (directory / f'{model.removesuffix("_stochastic")}.pt').is_file():
             raise SystemExit(f'error: no shipped {model} weights in {directory}; train them with --train')
-        return load(model, directory, dt=DT)
+        return load_predictor(model, directory, dt=DT)
 
     return shipped
 
@@ -273,6 +281,7 @@ def add_ethucy_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--data', type=Path, help=f'data directory (default ${DATA_ENV}, else ../shared/data/ethucy)')
     parser.add_argument('--folds', nargs='+', choices=tuple(FOLDS), default=list(FOLDS), help='default: all five')
     parser.add_argument('--seed', type=int, default=0, help='training seed; window at step t samples with seed + t')
+    parser.add_argument('--minutes', type=float, default=4.0, help='training budget per fold with --train')
     parser.add_argument('--samples', type=int, default=20, help='samples of a stochastic model (best-of-N)')
     parser.add_argument('--json', action='store_true')
 
@@ -308,7 +317,7 @@ def format_table(result: dict[str, Any]) -> str:
 def run_ethucy(args: argparse.Namespace) -> dict[str, Any]:
     """``dynoslam ethucy``: evaluate, print the table (to stderr with --json) and return the result."""
     data_dir = args.data or default_data_dir()
-    factory = predictor_factory(args.model, args.train, args.seed)
+    factory = predictor_factory(args.model, args.train, args.seed, args.minutes)
     samples = args.samples if args.model.endswith('_stochastic') else 0  # deterministic models: no sampling
     result = evaluate(factory, args.folds, samples, args.seed, data_dir)
     if args.model != 'cvm':

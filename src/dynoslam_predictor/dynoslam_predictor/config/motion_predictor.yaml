@@ -1,0 +1,13 @@
+# Defaults of the motion_predictor node. Override with `dynoslam launch -p motion_predictor.NAME:=VALUE`.
+motion_predictor:
+  ros__parameters:
+    model: gat_stochastic            # cvm | mlp | gat | gat_stochastic
+    weights_dir: ''                  # directory of <model>.pt + <model>.json; '' = the shipped weights
+    dt: 0.1                          # [s] the estimates' period and the forecast step (the model's)
+    horizon: 20                      # forecast steps published on `predictions`
+    num_samples: 32                  # Monte-Carlo samples of a stochastic model
+    min_variance: 0.0001             # [m^2] added to each published covariance's diagonal (SPD contract)
+    cvm_acceleration_density: 0.3    # [m^2/s^3] CVM model and fallback, as the backend's forecast
+    seed: 0                          # forecast k samples with seed + k
+    publish_after_subscribers: 0     # hold the outputs until each output topic has this many subscribers ...
+    publish_timeout: 15.0            # [s wall] ... or this long, then publish anyway (with a warning)

@@ -1,0 +1,201 @@
+"""Training/evaluation windows cut from ``Trajectories`` and the forecast metrics (RMSE, ADE/FDE, coverage)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from dynoslam_predictor.features import SceneState, state_from_positions
+from dynoslam_predictor.interface import Trajectories
+from dynoslam_predictor.models import last_velocities
+from dynoslam_predictor.network import MotionNet, rollout
+
+COVERAGE_LEVELS = {'1sigma': 1.0, '2sigma': 4.0}  # squared Mahalanobis radius of each ellipse
+COVERAGE_TARGETS = {'1sigma': 1.0 - np.exp(-0.5), '2sigma': 1.0 - np.exp(-2.0)}  # 2-D Gaussian: 39.3 %, 86.5 %
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Windows of several scenes, agents padded to the largest window (NaN)."""
+
+    past: np.ndarray  # (B, A, H + 1, 2)
+    future: np.ndarray  # (B, A, T, 2)
+    robot_past: np.ndarray  # (B, 2, 2), NaN without a robot
+    dt: float
+
+    def state(self) -> SceneState:
+        """The rollout state at the windows' current step."""
+        return state_from_positions(self.past, self.robot_past, self.dt)
+
+    def target(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Future positions (B, A, T, 2) with NaN zeroed, and where they count (B, A, T): known and predicted."""
+        future = torch.as_tensor(self.future, dtype=torch.float32)
+        present = torch.isfinite(torch.as_tensor(self.past[:, :, -2:])).all(dim=(2, 3))
+        known = torch.isfinite(future).all(dim=-1) & present[:, :, None]
+        return torch.nan_to_num(future), known
+
+
+class Windows:
+    """Every (scene, step) with at least one agent whose last two positions are known, as training windows."""
+
+    def __init__(self, scenes: Sequence[Trajectories], history: int, horizon: int) -> None:
+        if not scenes:
+            raise ValueError('no scenes')
+        self.scenes, self.history, self.horizon = list(scenes), history, horizon
+        self.dt = scenes[0].dt
+        index = []
+        for number, scene in enumerate(scenes):
+            finite = np.isfinite(scene.positions).all(axis=2)
+            steps = np.flatnonzero((finite[1:] & finite[:-1]).any(axis=1)[: len(finite) - 2]) + 1
+            index.append(np.column_stack([np.full(len(steps), number), steps]))
+        self.index = np.concatenate(index)
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def batch(self, rows: np.ndarray) -> Batch:
+        """The windows ``self.index[rows]``."""
+        cut = [self._window(*self.index[row]) for row in rows]
+        agents = max(len(window[0]) for window in cut)
+        past = np.full((len(cut), agents, self.history + 1, 2), np.nan)
+        future = np.full((len(cut), agents, self.horizon, 2), np.nan)
+        robot = np.full((len(cut), 2, 2), np.nan)
+        for number, (window_past, window_future, window_robot) in enumerate(cut):
+            past[number, : len(window_past)] = window_past
+            future[number, : len(window_future)] = window_future
+            robot[number] = window_robot
+        return Batch(past, future, robot, self.dt)
+
+    def _window(self, scene_number: int, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Past (A, H + 1, 2) and future (A, T, 2) of the agents present at ``step`` and ``step - 1``; robot (2, 2)."""
+        scene = self.scenes[scene_number]
+        positions = scene.positions
+        chosen = np.isfinite(positions[step - 1 : step + 1]).all(axis=(0, 2))
+        first = step - self.history
+        past = _rows(positions[:, chosen], first, step + 1)
+        future = _rows(positions[:, chosen], step + 1, step + 1 + self.horizon)
+        robot = np.full((2, 2), np.nan) if scene.robot is None else _rows(scene.robot, step - 1, step + 1)
+        return past.transpose(1, 0, 2), future.transpose(1, 0, 2), robot
+
+    def batches(self, rows: np.ndarray, size: int) -> Iterator[Batch]:
+        """``rows`` in consecutive batches of ``size``."""
+        for start in range(0, len(rows), size):
+            yield self.batch(rows[start : start + size])
+
+    def spread(self, count: int) -> np.ndarray:
+        """``count`` rows evenly spread over all windows (a fixed validation subset)."""
+        return np.unique(np.linspace(0, len(self) - 1, min(count, len(self))).astype(int))
+
+
+def _rows(array: np.ndarray, start: int, stop: int) -> np.ndarray:
+    """``array[start:stop]`` along axis 0, NaN-padded where the range leaves the array."""
+    out = np.full((stop - start, *array.shape[1:]), np.nan)
+    low, high = max(start, 0), min(stop, len(array))
+    if high > low:
+        out[low - start : high - start] = array[low:high]
+    return out
+
+
+def metric_steps(times: Sequence[float], dt: float, horizon: int) -> dict[str, int]:
+    """Forecast steps of the metric times that fit in the horizon, labelled by their time ('1.0s')."""
+    steps = {round(time / dt) for time in times} | {horizon}
+    return {f'{step * dt:.1f}s': step for step in sorted(steps) if 1 <= step <= horizon}
+
+
+def cvm_positions(batch: Batch) -> np.ndarray:
+    """Constant-velocity forecast (B, A, T, 2) of a batch."""
+    past = batch.past.reshape(-1, *batch.past.shape[2:])
+    velocity = last_velocities(past, batch.dt).reshape(*batch.past.shape[:2], 1, 2)
+    times = batch.dt * np.arange(1, batch.future.shape[2] + 1)[:, None]
+    return batch.past[:, :, -1:] + velocity * times
+
+
+class Accumulator:
+    """Sums of squared/absolute errors and coverage hits per forecast step, over all windows seen."""
+
+    def __init__(self, horizon: int) -> None:
+        self.count = np.zeros(horizon)
+        self.squared = np.zeros(horizon)
+        self.distance = np.zeros(horizon)
+        self.hits = {level: np.zeros(horizon) for level in COVERAGE_LEVELS}
+
+    def add(self, means: np.ndarray, batch: Batch, covariances: np.ndarray | None = None) -> None:
+        """Errors of ``means`` (B, A, T, 2) and, with ``covariances`` (B, A, T, 2, 2), coverage."""
+        _, known = batch.target()
+        known = known.numpy()
+        error = np.where(known[..., None], means - np.nan_to_num(batch.future), 0.0)
+        squared = (error**2).sum(-1)
+        self.count += known.sum(axis=(0, 1))
+        self.squared += squared.sum(axis=(0, 1))
+        self.distance += np.sqrt(squared).sum(axis=(0, 1))
+        if covariances is not None:
+            regularised = covariances + 1e-9 * np.eye(2)
+            mahalanobis = np.einsum('...i,...ij,...j->...', error, np.linalg.inv(regularised), error)
+            for level, radius in COVERAGE_LEVELS.items():
+                self.hits[level] += ((mahalanobis <= radius) & known).sum(axis=(0, 1))
+
+    def metrics(self, steps: dict[str, int], prefix: str = '', coverage: bool = False) -> dict[str, float]:
+        """ADE, FDE (last step), RMSE at ``steps`` and (if asked) coverage there."""
+        count = np.maximum(self.count, 1)
+        out = {
+            f'{prefix}ade': float(self.distance.sum() / count.sum()),
+            f'{prefix}fde': float(self.distance[-1] / count[-1]),
+        }
+        for label, step in steps.items():
+            out[f'{prefix}rmse_{label}'] = float(np.sqrt(self.squared[step - 1] / count[step - 1]))
+            if coverage:
+                for level in COVERAGE_LEVELS:
+                    out[f'{prefix}coverage_{level}_{label}'] = float(self.hits[level][step - 1] / count[step - 1])
+        return out
+
+
+def monte_carlo(
+    net: MotionNet, batch: Batch, samples: int, noise_scale: float, generator: torch.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sample means (B, A, T, 2) and covariances (B, A, T, 2, 2) of ``samples`` rollouts per window."""
+    state = batch.state().repeated(samples)
+    horizon = batch.future.shape[2]
+    noise = torch.randn((horizon, *state.present.shape, 2), generator=generator)
+    positions = rollout(net, state, horizon, batch.dt, noise, noise_scale).double().numpy()
+    positions = positions.reshape(len(batch.past), samples, *positions.shape[1:])
+    means = positions.mean(axis=1)
+    centred = positions - means[:, None]
+    covariances = np.einsum('bnati,bnatj->batij', centred, centred) / max(samples - 1, 1)
+    return means, covariances
+
+
+@torch.inference_mode()
+def evaluate(
+    net: MotionNet | None,
+    windows: Windows,
+    rows: np.ndarray,
+    times: Sequence[float],
+    samples: int = 0,
+    noise_scale: float = 1.0,
+    seed: int = 0,
+    groups: int = 640,
+) -> dict[str, float]:
+    """Metrics of CVM (always, prefix 'cvm_') and of ``net`` (deterministic, or Monte-Carlo with ``samples``).
+
+    Windows are rolled out ``groups`` // ``samples`` at a time (all samples of a window in one batch).
+    """
+    steps = metric_steps(times, windows.dt, windows.horizon)
+    cvm, model = Accumulator(windows.horizon), Accumulator(windows.horizon)
+    generator = torch.Generator().manual_seed(seed)
+    for batch in windows.batches(rows, max(1, groups // max(samples, 1))):
+        cvm.add(cvm_positions(batch), batch)
+        if net is None:
+            continue
+        if samples:
+            means, covariances = monte_carlo(net, batch, samples, noise_scale, generator)
+            model.add(means, batch, covariances)
+        else:
+            model.add(rollout(net, batch.state(), windows.horizon, windows.dt).double().numpy(), batch)
+    out = cvm.metrics(steps, 'cvm_')
+    if net is not None:
+        out |= model.metrics(steps, coverage=samples > 0)
+        out |= {f'ratio_{label}': out[f'rmse_{label}'] / out[f'cvm_rmse_{label}'] for label in steps}
+    return out

@@ -1,0 +1,140 @@
+"""Motion models behind the ``Predictor`` protocol: constant velocity (CVM) and the learned MLP / GAT."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dynoslam_predictor.features import state_from_positions
+from dynoslam_predictor.interface import Forecast, History, Predictor
+from dynoslam_predictor.network import MotionNet, NetConfig, rollout
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / 'weights'
+
+
+def last_velocities(positions: np.ndarray, dt: float, steps: int = 1) -> np.ndarray:
+    """(P, 2) mean velocity over the last ``steps`` finite displacements of each track (at least one exists)."""
+    displacements = np.diff(positions[:, -(steps + 1) :], axis=1) / dt
+    finite = np.isfinite(displacements).all(axis=2, keepdims=True)
+    total = np.where(finite, displacements, 0.0).sum(axis=1)
+    return total / np.maximum(finite.sum(axis=1), 1)
+
+
+class CvmPredictor:
+    """Constant velocity; with ``acceleration_density`` q > 0 the covariance of a white-acceleration CV model."""
+
+    name = 'cvm'
+
+    def __init__(self, velocity_steps: int = 1, acceleration_density: float = 0.0) -> None:
+        self.velocity_steps = velocity_steps
+        self.acceleration_density = acceleration_density
+
+    def predict(self, history: History, horizon: int, num_samples: int = 0, seed: int = 0) -> Forecast:
+        """Extrapolate the last velocity; samples (if asked) are drawn from the Gaussian forecast."""
+        now = history.positions[:, -1]
+        velocity = last_velocities(history.positions, history.dt, self.velocity_steps)
+        times = history.dt * np.arange(1, horizon + 1)
+        means = now[:, None] + times[None, :, None] * velocity[:, None]
+        variance = self.acceleration_density * times**3 / 3.0
+        covariances = np.broadcast_to(variance[None, :, None, None] * np.eye(2), (len(now), horizon, 2, 2)).copy()
+        samples = None
+        if num_samples > 0:
+            noise = np.random.default_rng(seed).standard_normal((num_samples, *means.shape))
+            samples = means[None] + noise * np.sqrt(variance)[None, None, :, None]
+        return Forecast(means=means, covariances=covariances, samples=samples)
+
+
+def _check_dt(expected: float, actual: float, what: str) -> None:
+    """Raise if a model trained at ``expected`` s is asked to run at ``actual`` s."""
+    if abs(expected - actual) > 1e-6:
+        raise ValueError(f'{what} was trained with dt = {expected} s, not {actual} s')
+
+
+def history_past(history: History, steps: int) -> np.ndarray:
+    """The last ``steps`` + 1 positions (P, steps + 1, 2) of a history, NaN-padded in front if it is shorter."""
+    positions = history.positions[:, -(steps + 1) :]
+    missing = steps + 1 - positions.shape[1]
+    return np.concatenate([np.full((len(positions), missing, 2), np.nan), positions], axis=1)
+
+
+class LearnedPredictor:
+    """A ``MotionNet`` behind the ``Predictor`` protocol: deterministic, or Monte-Carlo when sampling."""
+
+    name = 'learned'
+
+    def __init__(self, net: MotionNet, dt: float, num_samples: int = 0, noise_scale: float = 1.0) -> None:
+        self.net = net.eval()
+        self.dt = dt
+        self.num_samples = num_samples  # used when predict() is called with num_samples = 0
+        self.noise_scale = noise_scale
+
+    def predict(self, history: History, horizon: int, num_samples: int = 0, seed: int = 0) -> Forecast:
+        """Deterministic rollout, or ``num_samples`` (else the default) batched Monte-Carlo rollouts."""
+        _check_dt(self.dt, history.dt, self.name)
+        count = num_samples or self.num_samples
+        if len(history.positions) == 0:
+            samples = np.zeros((count, 0, horizon, 2)) if count else None
+            return Forecast(np.zeros((0, horizon, 2)), np.zeros((0, horizon, 2, 2)), samples)
+        robot = None if history.robot is None else history.robot[None, -2:]
+        state = state_from_positions(history_past(history, self.net.config.features.history)[None], robot, self.dt)
+        with torch.inference_mode():
+            if count == 0:
+                means = rollout(self.net, state, horizon, self.dt)[0].double().numpy()
+                return Forecast(means, np.zeros((*means.shape, 2)), None)
+            generator = torch.Generator().manual_seed(seed)
+            noise = torch.randn((horizon, count, len(history.positions), 2), generator=generator)
+            samples = rollout(self.net, state.repeated(count), horizon, self.dt, noise, self.noise_scale)
+        return forecast_from_samples(samples.double().numpy())
+
+
+def forecast_from_samples(samples: np.ndarray) -> Forecast:
+    """Per-step mean and sample covariance (np.cov convention, N - 1) of samples (N, P, T, 2)."""
+    means = samples.mean(axis=0)
+    x, y = np.moveaxis(samples - means, -1, 0)
+    xx, xy, yy = ((a * b).sum(axis=0) / max(len(samples) - 1, 1) for a, b in ((x, x), (x, y), (y, y)))
+    return Forecast(means, np.stack([xx, xy, xy, yy], axis=-1).reshape(*means.shape, 2), samples)
+
+
+class MlpPredictor(LearnedPredictor):
+    """Single-agent MLP (no neighbours)."""
+
+    name = 'mlp'
+
+
+class GatPredictor(LearnedPredictor):
+    """Graph attention over neighbours and the robot; stochastic when it samples."""
+
+    name = 'gat'
+
+
+def predictor_from_state(card: dict, state_dict: dict, stochastic: bool = False) -> LearnedPredictor:
+    """Rebuild a learned predictor from its model card and weights."""
+    net = MotionNet(NetConfig.from_dict(card['network']))
+    net.load_state_dict(state_dict)
+    kind = GatPredictor if net.config.attention else MlpPredictor
+    samples = card['num_samples'] if stochastic else 0
+    predictor = kind(net, card['dt'], samples, card['noise_scale'])
+    if stochastic:
+        predictor.name = f'{kind.name}_stochastic'
+    return predictor
+
+
+def load_predictor(name: str, weights_dir: Path | None = None, dt: float | None = None) -> Predictor:
+    """'cvm', 'mlp', 'gat', 'gat_stochastic' (or 'mlp_stochastic'); weights from ``weights_dir`` or the shipped ones.
+
+    Weights are read with ``torch.load(weights_only=True)``; a card whose dt differs from ``dt`` is rejected.
+    """
+    if name == 'cvm':
+        return CvmPredictor()
+    stem, stochastic = name.removesuffix('_stochastic'), name.endswith('_stochastic')
+    if stem not in ('mlp', 'gat'):
+        raise ValueError(f"unknown predictor '{name}' (cvm, mlp, gat, gat_stochastic, mlp_stochastic)")
+    directory = weights_dir or WEIGHTS_DIR
+    card = json.loads((directory / f'{stem}.json').read_text())
+    if dt is not None:
+        _check_dt(card['dt'], dt, f'{directory / stem}.pt')
+    state_dict = torch.load(directory / f'{stem}.pt', weights_only=True)
+    return predictor_from_state(card, state_dict, stochastic)

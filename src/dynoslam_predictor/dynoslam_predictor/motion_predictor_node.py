@@ -1,0 +1,142 @@
+"""ROS 2 node ``motion_predictor``: forecasts of the estimated pedestrians, published and as a service.
+
+* Subscribes ``slam/pedestrians`` (and ``slam/robot_pose``, the robot as a neighbour); after each message it
+  publishes ``predictions`` (``model`` set to the model that made them) and ``predictions/markers``, held
+  back at start-up until each has ``publish_after_subscribers`` subscribers (a recorder), as the backend's.
+* Serves ``predict`` (``dynoslam_msgs/srv/Predict``): forecasts of the histories in the request; a bad
+  request gets ``success = false`` and the reason, never an exception.
+
+The model is the ``model`` parameter (weights read with ``torch.load(weights_only=True)``); when it fails
+the node answers with CVM and logs a warning (:mod:`dynoslam_predictor.service`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from visualization_msgs.msg import MarkerArray
+
+from dynoslam_msgs.msg import AgentStateArray, PredictionArray
+from dynoslam_msgs.srv import Predict
+from dynoslam_predictor.histories import HistoryBuffer, history_length, padded
+from dynoslam_predictor.interface import History, Predictor
+from dynoslam_predictor.models import CvmPredictor, load_predictor
+from dynoslam_predictor.service import ForecastService, ServiceConfig
+from dynoslam_tools.node_runner import run_node
+from dynoslam_tools.outbox import Outbox
+from dynoslam_tools.parameters import declare_defaults
+from dynoslam_tools.prediction_messages import prediction_markers, predictions_message
+from dynoslam_tools.qos import STEP_QOS, reliable
+from dynoslam_tools.ros_time import from_stamp
+
+OUTPUT_DEPTH = 100  # steps held back at start-up at most, and the outputs' history depth
+OUTPUT_QOS = reliable(OUTPUT_DEPTH)
+CHECK_PERIOD_S = 0.05  # wall-clock period of the start-up check
+WARN_PERIOD_S = 2.0
+MAX_SERVICE_HORIZON = 100
+MAX_SERVICE_SAMPLES = 256
+ROBOT_POSES_KEPT = 50
+
+
+def make_predictor(p: dict[str, Any]) -> Predictor:
+    """The model of the node's parameters (CVM with the configured acceleration density)."""
+    if p['model'] == 'cvm':
+        return CvmPredictor(acceleration_density=p['cvm_acceleration_density'])
+    return load_predictor(p['model'], Path(p['weights_dir']) if p['weights_dir'] else None, p['dt'])
+
+
+def request_history(request: Predict.Request) -> tuple[list[int], History] | str:
+    """The request's histories as a History, or why it is unusable."""
+    if not (math.isfinite(request.dt) and request.dt > 0.0):
+        return f'dt must be > 0, got {request.dt}'
+    if not 1 <= request.horizon <= MAX_SERVICE_HORIZON or request.num_samples > MAX_SERVICE_SAMPLES:
+        return f'need 1 <= horizon <= {MAX_SERVICE_HORIZON} and num_samples <= {MAX_SERVICE_SAMPLES}'
+    tracks = [np.array([(p.x, p.y) for p in h.positions], dtype=float).reshape(-1, 2) for h in request.histories]
+    if not tracks:
+        return 'no histories'
+    if any(len(t) < 2 or not np.isfinite(t).all() for t in tracks):
+        return 'every history needs at least two finite positions'
+    robot = np.array([(p.x, p.y) for p in request.robot_history], dtype=float).reshape(-1, 2)
+    length = max(len(t) for t in tracks)
+    robot_history = padded([robot], length)[0] if len(robot) >= 2 and np.isfinite(robot).all() else None
+    return [int(h.id) for h in request.histories], History(padded(tracks, length), request.dt, robot_history)
+
+
+class MotionPredictorNode(Node):
+    """Forecasts ``slam/pedestrians`` on ``predictions``; serves ``predict``."""
+
+    def __init__(self, **node_options: Any) -> None:
+        super().__init__('motion_predictor', **node_options)
+        self.params = p = declare_defaults(self, 'dynoslam_predictor')
+        config = ServiceConfig(p['horizon'], p['num_samples'], p['min_variance'], p['cvm_acceleration_density'])
+        self.core = ForecastService(make_predictor(p), config, p['seed'])
+        self.buffer = HistoryBuffer(history_length(self.core.predictor), p['dt'])
+        self.robot_poses: dict[int, np.ndarray] = {}
+        self.outbox = Outbox(
+            (
+                self.create_publisher(PredictionArray, 'predictions', OUTPUT_QOS),
+                self.create_publisher(MarkerArray, 'predictions/markers', OUTPUT_QOS),
+            ),
+            p['publish_after_subscribers'], p['publish_timeout'], OUTPUT_DEPTH, self.get_logger().warning,
+        )
+        self.create_timer(CHECK_PERIOD_S, self.outbox.check, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.create_subscription(AgentStateArray, 'slam/pedestrians', self.on_pedestrians, STEP_QOS)
+        self.create_subscription(PoseWithCovarianceStamped, 'slam/robot_pose', self.on_robot_pose, STEP_QOS)
+        self.create_service(Predict, 'predict', self.on_predict)
+        self.get_logger().info(
+            f'model {self.core.predictor.name}, horizon {p["horizon"]}, {p["num_samples"]} samples if stochastic'
+        )
+
+    def warn(self, text: str) -> None:
+        self.get_logger().warning(text, throttle_duration_sec=WARN_PERIOD_S)
+
+    def on_robot_pose(self, message: PoseWithCovarianceStamped) -> None:
+        position = message.pose.pose.position
+        self.robot_poses[from_stamp(message.header.stamp)] = np.array([position.x, position.y])
+        while len(self.robot_poses) > ROBOT_POSES_KEPT:
+            del self.robot_poses[min(self.robot_poses)]
+
+    def on_pedestrians(self, message: AgentStateArray) -> None:
+        stamp = from_stamp(message.header.stamp)
+        positions = {int(a.id): np.array([a.position.x, a.position.y]) for a in message.agents}
+        accepted, warnings = self.buffer.add(stamp, positions, self.robot_poses.get(stamp))
+        for warning in warnings:
+            self.warn(warning)
+        if not accepted:
+            return
+        ids, history = self.buffer.history(self.params['dt'])
+        forecasts, model = [], self.core.predictor.name
+        if history is not None:
+            model, forecasts, warnings = self.core.forecast(ids, history)
+            for warning in warnings:
+                self.warn(warning)
+        self.outbox.publish((predictions_message(stamp, model, forecasts), prediction_markers(stamp, forecasts)))
+
+    def on_predict(self, request: Predict.Request, response: Predict.Response) -> Predict.Response:
+        started = time.perf_counter()
+        parsed = request_history(request)
+        if isinstance(parsed, str):
+            response.success, response.message = False, parsed
+            return response
+        ids, history = parsed
+        model, forecasts, warnings = self.core.forecast(ids, history, request.horizon, request.num_samples)
+        response.predictions = predictions_message(from_stamp(request.header.stamp), model, forecasts)
+        response.success = True
+        response.message = '; '.join(warnings) or f'{model} in {1e3 * (time.perf_counter() - started):.1f} ms'
+        return response
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``motion_predictor``."""
+    return run_node(MotionPredictorNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

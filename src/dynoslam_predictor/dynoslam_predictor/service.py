@@ -1,0 +1,71 @@
+"""Forecasts as the node graph needs them (ROS-free): any predictor, validated output, CVM fallback.
+
+A learned model that raises (missing weights, a bug) or returns non-finite numbers for a pedestrian never
+takes the node down: the step falls back to the constant-velocity model, with a warning. Covariances are
+symmetrised and get ``min_variance`` on the diagonal, so every published one is positive definite (the
+``PedestrianPrediction`` contract) even for deterministic models.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dynoslam_predictor.interface import Forecast, History, Predictor
+from dynoslam_predictor.models import CvmPredictor
+from dynoslam_tools.prediction_messages import PedestrianForecast
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """What every forecast is made of."""
+
+    horizon: int = 20  # steps
+    num_samples: int = 32  # Monte-Carlo samples of a stochastic model (ignored by deterministic ones)
+    min_variance: float = 1e-4  # [m^2] added to each covariance's diagonal
+    cvm_acceleration_density: float = 0.3  # [m^2/s^3] of the CVM (model and fallback), as the backend's forecast
+
+
+class ForecastService:
+    """Forecasts of the histories' pedestrians by ``predictor``, or by CVM when it fails."""
+
+    def __init__(self, predictor: Predictor, config: ServiceConfig = ServiceConfig(), seed: int = 0) -> None:
+        self.predictor, self.config = predictor, config
+        self.fallback = CvmPredictor(acceleration_density=config.cvm_acceleration_density)
+        self.seed = seed
+        self.calls = 0
+
+    @property
+    def stochastic(self) -> bool:
+        return self.predictor.name.endswith('_stochastic')
+
+    def forecast(
+        self, ids: list[int], history: History, horizon: int | None = None, num_samples: int | None = None
+    ) -> tuple[str, list[PedestrianForecast], list[str]]:
+        """(model used, finite forecasts, warnings); ``horizon`` and ``num_samples`` default to the config's."""
+        horizon = horizon or self.config.horizon
+        samples = (self.config.num_samples if num_samples is None else num_samples) if self.stochastic else 0
+        self.calls += 1
+        warnings: list[str] = []
+        try:
+            forecast = self.predictor.predict(history, horizon, samples, self.seed + self.calls)
+            model = self.predictor.name
+        except Exception as error:  # a failing model must not stop the forecasts
+            warnings.append(f'{self.predictor.name} failed ({error!r}): CVM instead')
+            model, forecast = self.fallback.name, self.fallback.predict(history, horizon)
+        return model, self._pedestrian_forecasts(ids, history.dt, forecast, warnings), warnings
+
+    def _pedestrian_forecasts(
+        self, ids: list[int], dt: float, forecast: Forecast, warnings: list[str]
+    ) -> list[PedestrianForecast]:
+        covariances = 0.5 * (forecast.covariances + forecast.covariances.swapaxes(-1, -2))
+        covariances = covariances + self.config.min_variance * np.eye(2)
+        result = []
+        for row, pedestrian in enumerate(ids):
+            means, covariance = forecast.means[row], covariances[row]
+            if np.isfinite(means).all() and np.isfinite(covariance).all():
+                result.append(PedestrianForecast(pedestrian, dt, means, covariance))
+            else:
+                warnings.append(f'pedestrian {pedestrian}: non-finite forecast dropped')
+        return result

@@ -1,0 +1,357 @@
+"""Training of the MLP and GAT motion models: multi-step rollout loss, early stopping, noise calibration.
+
+1. Mean: teacher-free rollouts of ``train_horizon`` steps from random (scene, step) windows, MSE of the
+   positions, Adam, early stopping on the validation ADE.
+2. Noise: the noise head alone, by the Gaussian NLL of the true positions under the per-step mean and
+   covariance of ``noise_samples`` Monte-Carlo rollouts (reparameterised, so gradients pass the samples).
+3. Calibration: one global scale of the noise so the validation coverage of the 2-sigma ellipses (by default;
+   ``calibration_levels``) at the metric times is as close as possible to 86.5 %. The errors are heavier-tailed
+   than a Gaussian (unpredictable waypoint switches, a 20-sample covariance), so 1 sigma and 2 sigma cannot
+   both be met by one scale: docs/predictor.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from dynoslam_predictor.evaluation import COVERAGE_TARGETS, Batch, Windows, evaluate, metric_steps
+from dynoslam_predictor.features import FeatureConfig
+from dynoslam_predictor.interface import Trajectories
+from dynoslam_predictor.models import WEIGHTS_DIR, LearnedPredictor, predictor_from_state
+from dynoslam_predictor.network import NOISE_ROWS, MotionNet, NetConfig, rollout
+
+CARD_FORMAT = 1
+MODELS = ('mlp', 'gat')
+CALIBRATION_EXPONENTS = (-2.0, -1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5, 2.0)  # noise scales 2^e tried first
+COVARIANCE_JITTER = 1e-4  # [m^2] added to sample covariances in the NLL
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """Hyper-parameters of one training run (all stored in the model card)."""
+
+    history: int = 5  # H past velocities
+    horizon: int = 20  # forecast steps of the validation metrics
+    train_horizon: int | None = None  # rollout steps of the training loss; None: ``horizon``; 1: one-step
+    radius: float = 5.0  # [m]
+    ego_frame: bool = True
+    relative_neighbours: bool = True
+    hidden: int = 32
+    pair_hidden: int = 16
+    head_hidden: int = 64
+    batch_size: int = 32  # windows per optimiser step
+    learning_rate: float = 2e-3
+    max_steps: int = 20_000
+    max_minutes: float = 20.0  # wall-time budget of the mean's training
+    eval_every: int = 250  # optimiser steps between validations
+    patience: int = 6  # validations without improvement before stopping (learning rate halved after 2)
+    val_windows: int = 2000
+    calibration_windows: int = 600  # validation windows (evenly spread) the noise scale is fitted on
+    noise_steps: int = 500  # optimiser steps of the noise head (0: keep its initial constant std)
+    noise_samples: int = 8
+    calibrate: bool = True
+    calibration_levels: tuple[str, ...] = ('2sigma',)  # coverage levels the noise scale is fitted to
+    num_samples: int = 20  # Monte-Carlo samples of the stochastic forecast (its default, and the calibration's)
+    metric_times: tuple[float, ...] = (1.0, 2.0)  # [s]
+
+    def network(self, model: str) -> NetConfig:
+        """The architecture of ``model`` ('mlp' or 'gat')."""
+        if model not in MODELS:
+            raise ValueError(f"model must be one of {MODELS}, not '{model}'")
+        features = FeatureConfig(self.history, self.radius, self.ego_frame, self.relative_neighbours)
+        return NetConfig(model == 'gat', self.hidden, self.pair_hidden, self.head_hidden, features=features)
+
+
+def rollout_loss(net: MotionNet, batch: Batch) -> torch.Tensor:
+    """Mean squared position error of a teacher-free rollout over the batch's future."""
+    future, known = batch.target()
+    positions = rollout(net, batch.state(), future.shape[2], batch.dt)
+    return ((positions - future) ** 2).sum(-1)[known].mean()
+
+
+def gaussian_nll(net: MotionNet, batch: Batch, samples: int, generator: torch.Generator) -> torch.Tensor:
+    """NLL of the true positions under the per-step sample mean/covariance of ``samples`` rollouts."""
+    future, known = batch.target()
+    state = batch.state().repeated(samples)
+    noise = torch.randn((future.shape[2], *state.present.shape, 2), generator=generator)
+    positions = rollout(net, state, future.shape[2], batch.dt, noise).unflatten(0, (len(future), samples))
+    mean = positions.mean(dim=1)
+    centred = positions - mean[:, None]
+    cov = torch.einsum('bnati,bnatj->batij', centred, centred) / (samples - 1) + COVARIANCE_JITTER * torch.eye(2)
+    error = torch.where(known[..., None], future - mean, 0.0)  # no NaN gradients from padding
+    det = torch.where(known, cov[..., 0, 0] * cov[..., 1, 1] - cov[..., 0, 1] ** 2, 1.0)
+    quadratic = (
+        cov[..., 1, 1] * error[..., 0] ** 2
+        - 2 * cov[..., 0, 1] * error[..., 0] * error[..., 1]
+        + cov[..., 0, 0] * error[..., 1] ** 2
+    ) / det
+    return (0.5 * (torch.log(det) + quadratic))[known].mean()
+
+
+class Trainer:
+    """One training run: the network, the data windows, the random streams and the progress bar."""
+
+    def __init__(
+        self,
+        model: str,
+        train: Sequence[Trajectories],
+        val: Sequence[Trajectories],
+        seed: int,
+        config: TrainingConfig,
+        progress: bool,
+    ) -> None:
+        torch.manual_seed(seed)
+        self.config, self.seed = config, seed
+        self.rng = np.random.default_rng(seed)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.net = MotionNet(config.network(model))
+        self.train = Windows(train, config.history, config.train_horizon or config.horizon)
+        self.val = Windows(val, config.history, config.horizon)
+        self.val_rows = self.val.spread(config.val_windows)
+        self.progress = progress
+
+    def _random_batch(self) -> Batch:
+        return self.train.batch(self.rng.integers(len(self.train), size=self.config.batch_size))
+
+    def _validate(self) -> float:
+        return evaluate(self.net, self.val, self.val_rows, self.config.metric_times)['ade']
+
+    def fit_mean(self) -> dict[str, float]:
+        """Optimise the velocity head and encoders with early stopping; restore the best validation state."""
+        config = self.config
+        optimiser = torch.optim.Adam(self.net.parameters(), lr=config.learning_rate)
+        best, best_state, best_step, stale, losses = np.inf, copy.deepcopy(self.net.state_dict()), 0, 0, []
+        deadline = time.monotonic() + 60.0 * config.max_minutes
+        bar = tqdm(total=config.max_steps, desc=f'train {self.net_kind}', file=sys.stderr, disable=not self.progress)
+        for step in range(1, config.max_steps + 1):
+            loss = rollout_loss(self.net, self._random_batch())
+            optimiser.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
+            optimiser.step()
+            losses.append(loss.item())
+            bar.update()
+            if step % config.eval_every and step < config.max_steps and time.monotonic() < deadline:
+                continue
+            score = self._validate()
+            if score < best:
+                best, best_state, best_step, stale = score, copy.deepcopy(self.net.state_dict()), step, 0
+            else:
+                stale += 1
+                if stale % 2 == 0:
+                    for group in optimiser.param_groups:
+                        group['lr'] /= 2
+            bar.set_postfix(loss=f'{np.mean(losses[-config.eval_every :]):.4f}', val_ade=f'{score:.4f}')
+            if stale >= config.patience or time.monotonic() >= deadline:
+                break
+        bar.close()
+        self.net.load_state_dict(best_state)
+        return {
+            'steps': step,
+            'best_step': best_step,
+            'best_val_ade': float(best),
+            'first_train_loss': float(np.mean(losses[:10])),
+            'final_train_loss': float(np.mean(losses[-10:])),
+        }
+
+    @property
+    def net_kind(self) -> str:
+        return 'gat' if self.net.config.attention else 'mlp'
+
+    def fit_noise(self) -> dict[str, float]:
+        """Train the noise rows of the output layer alone by the Monte-Carlo Gaussian NLL."""
+        config, out = self.config, self.net.out
+        self.net.requires_grad_(False)
+        out.requires_grad_(True)
+        rows = torch.zeros(len(out.bias), 1)
+        rows[NOISE_ROWS] = 1.0
+        hooks = [
+            out.weight.register_hook(lambda grad: grad * rows),
+            out.bias.register_hook(lambda grad: grad * rows[:, 0]),
+        ]
+        optimiser = torch.optim.Adam(out.parameters(), lr=3e-3)
+        losses = []
+        for _ in tqdm(range(config.noise_steps), desc='noise', file=sys.stderr, disable=not self.progress):
+            batch = self.train.batch(self.rng.integers(len(self.train), size=max(1, config.batch_size // 4)))
+            loss = gaussian_nll(self.net, batch, config.noise_samples, self.generator)
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            losses.append(loss.item())
+        for hook in hooks:
+            hook.remove()
+        self.net.requires_grad_(True)
+        return {'noise_steps': config.noise_steps, 'final_nll': float(np.mean(losses[-50:])) if losses else None}
+
+    def stochastic_metrics(self, scale: float, rows: np.ndarray | None = None) -> dict[str, float]:
+        """Validation metrics of the Monte-Carlo forecast with noise ``scale`` (on ``rows``, default all)."""
+        config = self.config
+        rows = self.val_rows if rows is None else rows
+        return evaluate(self.net, self.val, rows, config.metric_times, config.num_samples, scale, self.seed)
+
+    def calibration_error(self, scale: float) -> float:
+        """Squared distance of the validation coverage (calibration levels, metric times) from the Gaussian's."""
+        steps = metric_steps(self.config.metric_times, self.val.dt, self.val.horizon)
+        rows = self.val_rows[np.linspace(0, len(self.val_rows) - 1, self.config.calibration_windows).astype(int)]
+        metrics = self.stochastic_metrics(scale, np.unique(rows))
+        return sum(
+            (metrics[f'coverage_{level}_{label}'] - COVERAGE_TARGETS[level]) ** 2
+            for level in self.config.calibration_levels
+            for label in steps
+        )
+
+    def calibrate(self) -> float:
+        """The global noise scale closest to calibration: a grid of powers of 2, then two halvings of the step."""
+        errors = {exponent: self.calibration_error(2.0**exponent) for exponent in CALIBRATION_EXPONENTS}
+        step = CALIBRATION_EXPONENTS[1] - CALIBRATION_EXPONENTS[0]
+        for _ in range(2):
+            step /= 2
+            best = min(errors, key=errors.get)
+            errors |= {exponent: self.calibration_error(2.0**exponent) for exponent in (best - step, best + step)}
+        return 2.0 ** min(errors, key=errors.get)
+
+
+def git_commit() -> str | None:
+    """HEAD of the repository holding this file, if any (read-only)."""
+    try:
+        result = subprocess.run(
+            ['git', 'rev-parse', 'HEAD'], cwd=Path(__file__).parent, capture_output=True, text=True, check=True
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return result.stdout.strip()
+
+
+def train(
+    model: str,
+    train: list[Trajectories],
+    val: list[Trajectories],
+    seed: int,
+    config: TrainingConfig | None = None,
+    progress: bool = True,
+) -> tuple[LearnedPredictor, dict]:
+    """Train ``model`` ('mlp' or 'gat'); the deterministic predictor and its model card.
+
+    The card holds everything to rebuild it (``predictor_from_state``); its stochastic variant samples with the
+    calibrated ``noise_scale``.
+    """
+    config = config or TrainingConfig()
+    start = time.monotonic()
+    trainer = Trainer(model, train, val, seed, config, progress)
+    log = trainer.fit_mean()
+    if config.noise_steps:
+        log |= trainer.fit_noise()
+    scale = trainer.calibrate() if config.calibrate else 1.0
+    card = {
+        'format': CARD_FORMAT,
+        'model': model,
+        'dt': trainer.train.dt,
+        'network': trainer.net.config.to_dict(),
+        'num_samples': config.num_samples,
+        'noise_scale': scale,
+        'seed': seed,
+        'commit': git_commit(),
+        'training': asdict(config),
+        'data': {'train_scenes': len(train), 'val_scenes': len(val), 'val_windows': len(trainer.val_rows)},
+        'parameters': sum(parameter.numel() for parameter in trainer.net.parameters()),
+        'log': log,
+        'metrics': {
+            'validation': evaluate(trainer.net, trainer.val, trainer.val_rows, config.metric_times),
+            'validation_stochastic': trainer.stochastic_metrics(scale),
+        },
+        'training_time_s': time.monotonic() - start,
+    }
+    return predictor_from_state(card, trainer.net.state_dict()), card
+
+
+def save(predictor: LearnedPredictor, card: dict, directory: Path, stem: str) -> None:
+    """``directory/stem.pt`` (the state dict) and ``directory/stem.json`` (the model card)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    torch.save(predictor.net.state_dict(), directory / f'{stem}.pt')
+    (directory / f'{stem}.json').write_text(json.dumps(card, indent=1) + '\n')
+
+
+def test_metrics(predictor: LearnedPredictor, card: dict, scenes: list[Trajectories], count: int) -> dict:
+    """Deterministic and Monte-Carlo metrics of a trained predictor on held-out scenes (same rules as validation)."""
+    config = TrainingConfig(**{**card['training'], 'metric_times': tuple(card['training']['metric_times'])})
+    windows = Windows(scenes, config.history, config.horizon)
+    rows = windows.spread(count)
+    net, times = predictor.net, config.metric_times
+    return {
+        'scenes': len(scenes),
+        'windows': len(rows),
+        'deterministic': evaluate(net, windows, rows, times),
+        'stochastic': evaluate(net, windows, rows, times, config.num_samples, card['noise_scale'], card['seed']),
+    }
+
+
+# -- command line --------------------------------------------------------------------------------------------
+
+
+def add_train_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``dynoslam train``."""
+    parser.add_argument('--model', choices=MODELS, required=True)
+    parser.add_argument('--data', type=Path, required=True, help='simulated dataset directory (dynoslam generate)')
+    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--out', type=Path, default=WEIGHTS_DIR, help='weights directory (default: the shipped one)')
+    parser.add_argument('--limit', type=int, default=None, help='use at most this many training episodes')
+    parser.add_argument('--val-fraction', type=float, default=0.1, help='last episodes of train used to validate')
+    parser.add_argument('--test-windows', type=int, default=3000, help='test-split windows evaluated (0: none)')
+    parser.add_argument('--max-minutes', type=float, default=TrainingConfig.max_minutes)
+    parser.add_argument('--max-steps', type=int, default=TrainingConfig.max_steps)
+    parser.add_argument('--threads', type=int, default=1, help='torch threads (default 1)')
+    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+
+
+def generated_seeds(directory: Path, split: str, limit: int | None = None) -> list[int]:
+    """Seeds of ``split`` whose episodes exist, in the order ``load_trajectories`` reads them."""
+    from dynoslam_predictor.dataset import episode_path, split_seeds
+
+    return [seed for seed in split_seeds(directory, split) if episode_path(directory, 'agents', seed).exists()][:limit]
+
+
+def seed_ranges(seeds: list[int]) -> str:
+    """'0-940, 942-1000' for a sorted seed list."""
+    ranges, start = [], None
+    for previous, seed in zip([None, *seeds], [*seeds, None], strict=True):
+        if start is None:
+            start = seed
+        elif seed is None or seed != previous + 1:
+            ranges.append(f'{start}-{previous}' if previous != start else f'{start}')
+            start = seed
+    return ', '.join(ranges)
+
+
+def run_train(args: argparse.Namespace) -> dict:
+    """``dynoslam train``: train on ``--data``'s train split, evaluate on its test split, save; the card."""
+    from dynoslam_predictor.dataset import load_trajectories
+
+    torch.set_num_threads(args.threads)
+    seeds = generated_seeds(args.data, 'train', args.limit)
+    scenes = load_trajectories(args.data, 'train', args.limit)
+    split = len(scenes) - max(1, round(args.val_fraction * len(scenes)))
+    config = TrainingConfig(max_minutes=args.max_minutes, max_steps=args.max_steps)
+    predictor, card = train(args.model, scenes[:split], scenes[split:], args.seed, config, not args.no_progress)
+    card['data'] |= {
+        'directory': str(args.data),
+        'train_seeds': seed_ranges(seeds[:split]),
+        'val_seeds': seed_ranges(seeds[split:]),
+    }
+    if args.test_windows:
+        test = load_trajectories(args.data, 'test')
+        card['data']['test_seeds'] = seed_ranges(generated_seeds(args.data, 'test'))
+        card['metrics']['test'] = test_metrics(predictor, card, test, args.test_windows)
+    save(predictor, card, args.out, args.model)
+    return card
