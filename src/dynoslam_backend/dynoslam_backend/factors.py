@@ -74,11 +74,15 @@ def velocity_random_walk(previous: int, current: int, std: float) -> gtsam.Betwe
 def second_difference_factor(
     before: int, previous: int, current: int, correction: np.ndarray, covariance: np.ndarray
 ) -> gtsam.LinearContainerFactor:
-    """p_i - 2 p_{i-1} + p_{i-2} ~ N(correction, covariance): a learned deviation from constant velocity."""
-    eye = np.eye(2)
+    """p_i - 2 p_{i-1} + p_{i-2} ~ N(correction, covariance): a learned deviation from constant velocity.
+
+    The full covariance is whitened into the Jacobian (GTSAM's three-key JacobianFactor takes a diagonal
+    noise model only): W = L^-1 with covariance = L L^T, unit noise.
+    """
+    whiten = np.linalg.inv(np.linalg.cholesky(np.asarray(covariance, dtype=float)))
     jacobian = gtsam.JacobianFactor(
-        before, eye, previous, -2.0 * eye, current, eye, np.asarray(correction, dtype=float),
-        gtsam.noiseModel.Gaussian.Covariance(np.asarray(covariance, dtype=float)),
+        before, whiten, previous, -2.0 * whiten, current, whiten, whiten @ np.asarray(correction, dtype=float),
+        gtsam.noiseModel.Unit.Create(2),
     )
     origin = gtsam.Values()
     for key in (before, previous, current):
