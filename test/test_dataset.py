@@ -176,3 +176,30 @@ def test_command_line_generates_one_split(tmp_path: Path) -> None:
     summary = dataset.run_generate(args)
     assert summary['generated'] == 1 and (args.workers, summary['requested']) == (1, 1)
     assert episode_path(tmp_path, 'agents', 11).exists() and not episode_path(tmp_path, 'agents', 10).exists()
+
+
+def test_recording_replays_the_episode_into_the_backend_with_a_learned_forecaster(directory: Path) -> None:
+    """The recorded inputs are the simulator's; the online protocol runs on them with a forecaster's priors."""
+    from dynoslam_backend.evaluation import EvaluationConfig, evaluate_online
+    from dynoslam_backend.graph import BackendConfig, MotionPrior
+    from dynoslam_predictor.dataset import load_recording
+    from dynoslam_predictor.models import CvmPredictor
+    from dynoslam_predictor.slam_priors import LearnedForecaster
+    from dynoslam_sim.sensors import SensorConfig
+
+    recording = load_recording(directory, SEEDS[0])
+    agents = read(directory, 'agents', SEEDS[0])
+    assert len(recording.inputs) == len(recording.truth) == int(pc.max(agents['step']).as_py()) + 1
+    detections = read(directory, 'detections', SEEDS[0])
+    assert sum(len(s.detections.ids) for s in recording.inputs) == detections.num_rows
+    assert recording.inputs[0].odometry is None and recording.inputs[1].odometry is not None
+    assert [s.time_ns for s in recording.inputs[:3]] == [0, 100_000_000, 200_000_000]
+
+    degraded = load_recording(directory, SEEDS[0], SensorConfig(field_of_view=np.radians(120), miss_probability=0.3))
+    kept = [b for s in degraded.inputs for b in s.detections.bearings]
+    assert 0 < len(kept) < 0.7 * detections.num_rows and np.abs(kept).max() <= np.radians(60)
+
+    config = EvaluationConfig(backend=BackendConfig(motion_prior=MotionPrior.LEARNED), protocols=('online',))
+    result = evaluate_online(recording, config, LearnedForecaster(CvmPredictor()))
+    assert result['online_robot_rmse'] < 0.1 and result['online_lm_rmse'] < 0.3
+    assert result['online_pred_rmse_10'] > 0.0 and len(result['forecast_latencies_s']) == len(recording.inputs)

@@ -4,9 +4,6 @@ the CVM on a real scene (data read from $DYNOSLAM_ETHUCY or ../shared/data/ethuc
 from __future__ import annotations
 
 import argparse
-import re
-import sys
-import types
 from pathlib import Path
 
 import numpy as np
@@ -219,19 +216,15 @@ def test_run_ethucy_cvm_prints_a_table(capsys: pytest.CaptureFixture[str]) -> No
     assert '| HOTEL | 445 |' in capsys.readouterr().err
 
 
-def test_learned_model_without_its_module_exits_clearly(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setitem(sys.modules, 'dynoslam_predictor.training', None)
-    with pytest.raises(SystemExit, match=re.escape('dynoslam_predictor.training.train_predictor')):
-        run_ethucy(cli_args('--model', 'gat', '--train'))
-
-
 def test_learned_models_are_trained_per_fold_or_loaded_from_the_fold_directory(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     calls: list[tuple] = []
-    training = types.ModuleType('dynoslam_predictor.training')
-    training.train_predictor = lambda model, train, val, seed: calls.append((model, len(train), len(val), seed))
-    monkeypatch.setitem(sys.modules, 'dynoslam_predictor.training', training)
+
+    def train_fold(model: str, fold: str, train: list, val: list, seed: int, minutes: float) -> None:
+        calls.append((model, len(train), len(val), seed))
+
+    monkeypatch.setattr(ethucy, 'train_fold', train_fold)
     monkeypatch.setattr('dynoslam_predictor.models.load_predictor', lambda *args, **kwargs: calls.append(args))
     monkeypatch.setattr(ethucy, 'WEIGHTS_DIR', tmp_path)
     predictor_factory('gat', True, seed=3)('ZARA1', [SCENE], [SCENE, SCENE])

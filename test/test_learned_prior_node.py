@@ -1,0 +1,53 @@
+"""The backend's learned prior through the predictor service, in-process: the node graph uses the same priors
+as the in-process evaluation, and keeps going on CVM when the predictor vanishes mid-run."""
+
+from __future__ import annotations
+
+import numpy as np
+from rclpy.parameter import Parameter
+from test_backend_node import Probe, ReferenceCore, make_backend, node_parameters, simulated_sweeps
+
+from dynoslam_backend.graph import MotionPrior
+from dynoslam_predictor.models import CvmPredictor
+from dynoslam_predictor.motion_predictor_node import MotionPredictorNode
+from dynoslam_predictor.slam_priors import LearnedForecaster
+from dynoslam_tools.ros_time import from_stamp
+
+LEARNED = {'motion_prior': 'learned', 'publish_predictions': False}
+
+
+def test_learned_priors_match_the_in_process_forecaster_and_survive_a_dead_predictor(ros_context, spin_until) -> None:
+    backend = make_backend(ros_context, **LEARNED)
+    predictor = MotionPredictorNode(context=ros_context, parameter_overrides=[Parameter('model', value='cvm')])
+    probe = Probe(ros_context)
+    inputs = (probe.odom_pub, probe.detections_pub)
+    assert spin_until(
+        [backend, predictor, probe],
+        lambda: all(p.get_subscription_count() > 0 for p in inputs) and backend.predictor.service_is_ready(),
+    )
+    reference = ReferenceCore(node_parameters(**LEARNED))
+    assert reference.core.config.motion_prior is MotionPrior.LEARNED
+    forecaster = LearnedForecaster(CvmPredictor(acceleration_density=0.3))
+    priors: dict = {}
+    sweeps = simulated_sweeps(seed=4, num_pedestrians=6, ticks=24)
+    for index, sweep in enumerate(sweeps):
+        if index == 16:  # the predictor dies mid-run
+            predictor.destroy_node()
+        count = len(probe.poses)
+        probe.send(sweep)
+        assert spin_until([], lambda count=count: len(probe.poses) > count)
+        estimate, _ = reference.step(sweep.detections, sweep.odometry, priors if index <= 16 else {})
+        position = probe.poses[-1].pose.pose.position
+        np.testing.assert_allclose([position.x, position.y], estimate.robot_pose[:2], rtol=0, atol=1e-9)
+        priors = forecaster(reference.core, estimate, 0.1).velocity_priors
+        stamp = from_stamp(probe.poses[-1].header.stamp)
+        if index < 16 and priors:  # wait for the predictor's answer: the next step uses it
+            assert spin_until([], lambda stamp=stamp: backend.priors is not None and backend.priors[0] == stamp)
+            published = backend.priors[1]
+            assert published.keys() == priors.keys()
+            for pedestrian, prior in priors.items():
+                np.testing.assert_allclose(published[pedestrian].mean, prior.mean, rtol=0, atol=1e-9)
+                np.testing.assert_allclose(published[pedestrian].covariance, prior.covariance, rtol=0, atol=1e-12)
+    assert backend.priors[0] < from_stamp(probe.poses[-1].header.stamp)  # no answer since the predictor died
+    assert len(probe.poses) == len(sweeps) and backend.forecast_pubs == ()  # forecasts are the predictor's
+    assert 0 < len(probe.predictions) <= 16 and {p.model for p in probe.predictions} == {'cvm'}

@@ -1,0 +1,137 @@
+"""The motion_predictor's cores (histories, forecast service) without ROS, and the node in-process: forecasts
+of slam/pedestrians on `predictions`, the `predict` service, bad input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import Point
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
+from dynoslam_msgs.msg import AgentHistory, AgentState, AgentStateArray, PredictionArray
+from dynoslam_msgs.srv import Predict
+from dynoslam_predictor.histories import HistoryBuffer
+from dynoslam_predictor.interface import Forecast, History
+from dynoslam_predictor.models import CvmPredictor
+from dynoslam_predictor.motion_predictor_node import MotionPredictorNode
+from dynoslam_predictor.service import ForecastService, ServiceConfig
+from dynoslam_tools.qos import STEP_QOS
+from dynoslam_tools.ros_time import to_stamp
+
+DT_NS = 100_000_000
+
+
+def walker(step: int, pedestrian: int = 1) -> np.ndarray:
+    """Pedestrian ``pedestrian`` walks along x at 1 m/s, one row per pedestrian id."""
+    return np.array([0.1 * step, float(pedestrian)])
+
+
+def test_history_buffer_pads_drops_vanished_and_restarts_on_bad_time() -> None:
+    buffer = HistoryBuffer(length=4, dt=0.1)
+    for step in range(3):
+        assert buffer.add(step * DT_NS, {1: walker(step), 2: walker(step, 2)}, np.zeros(2)) == (True, [])
+    buffer.add(3 * DT_NS, {1: walker(3), 3: walker(3, 3)}, None)  # 2 vanished, 3 is new
+    ids, history = buffer.history(0.1)
+    assert ids == [1]  # 3 has one position only
+    np.testing.assert_allclose(history.positions[0], [walker(s) for s in range(4)])
+    assert history.robot is None
+    buffer.add(4 * DT_NS, {1: walker(4), 3: walker(4, 3)}, None)
+    ids, history = buffer.history(0.1)
+    assert ids == [1, 3] and np.isnan(history.positions[1, :2]).all() and np.isfinite(history.positions[1, 2:]).all()
+
+    accepted, warnings = buffer.add(4 * DT_NS, {1: walker(4)}, None)
+    assert not accepted and 'repeated' in warnings[0]
+    assert 'jumped back' in buffer.add(0, {1: walker(0)}, None)[1][0]
+    assert buffer.history(0.1) == ([], None)
+    assert 'gap' in buffer.add(5 * DT_NS, {1: walker(5)}, None)[1][0]
+    _, warnings = buffer.add(6 * DT_NS, {1: np.array([math.nan, 0.0])}, None)
+    assert 'non-finite' in warnings[0] and buffer.tracks == {}
+
+
+class Failing:
+    name = 'gat'
+
+    def predict(self, history: History, horizon: int, num_samples: int = 0, seed: int = 0) -> Forecast:
+        raise RuntimeError('no weights')
+
+
+def test_forecast_service_falls_back_to_cvm_and_publishes_positive_definite_covariances() -> None:
+    history = History(np.stack([[walker(0), walker(1)], [walker(0, 2), walker(1, 2)]]), 0.1)
+    model, forecasts, warnings = ForecastService(Failing(), ServiceConfig(horizon=5)).forecast([1, 2], history)
+    assert model == 'cvm' and 'no weights' in warnings[0] and len(forecasts) == 2
+    np.testing.assert_allclose(forecasts[0].means[-1], [0.6, 1.0], atol=1e-12)
+
+    model, forecasts, warnings = ForecastService(CvmPredictor(), ServiceConfig(horizon=5)).forecast([1, 2], history)
+    assert model == 'cvm' and warnings == []
+    for forecast in forecasts:  # q = 0: zero covariance, floored to min_variance
+        assert (np.linalg.eigvalsh(forecast.covariances) >= 1e-4 - 1e-12).all()
+
+    broken = History(history.positions.copy(), 0.1)
+    broken.positions[1, -1] = (math.inf, 0.0)
+    _, forecasts, warnings = ForecastService(CvmPredictor(), ServiceConfig(horizon=5)).forecast([1, 2], broken)
+    assert [f.pedestrian for f in forecasts] == [1] and 'pedestrian 2' in warnings[0]
+
+
+def pedestrians_message(step: int, *ids: int) -> AgentStateArray:
+    message = AgentStateArray(agents=[AgentState(id=i, position=Point(x=walker(step, i)[0], y=float(i))) for i in ids])
+    message.header.stamp, message.header.frame_id = to_stamp(step * DT_NS), 'map'
+    return message
+
+
+@pytest.fixture
+def predictor_graph(ros_context, spin_until):
+    node = MotionPredictorNode(
+        context=ros_context, parameter_overrides=[Parameter('model', value='cvm'), Parameter('horizon', value=10)]
+    )
+    probe = Node('probe', context=ros_context)
+    received: list[PredictionArray] = []
+    publisher = probe.create_publisher(AgentStateArray, 'slam/pedestrians', STEP_QOS)
+    probe.create_subscription(PredictionArray, 'predictions', received.append, STEP_QOS)
+    client = probe.create_client(Predict, 'predict')
+    assert spin_until(
+        [node, probe], lambda: publisher.get_subscription_count() > 0 and node.count_subscribers('predictions') > 0
+    )
+    yield publisher, received, client
+    node.destroy_node()
+    probe.destroy_node()
+
+
+def test_node_forecasts_the_estimates_and_survives_bad_stamps(predictor_graph, spin_until) -> None:
+    publisher, received, _ = predictor_graph
+    steps = [0, 1, 2, 2, 0, 1]  # a repeated stamp, then time jumps back (bag loop)
+    for step in steps:
+        publisher.publish(pedestrians_message(step, 1, 2))
+    assert spin_until([], lambda: len(received) == len(steps) - 1)  # the repeated stamp is ignored
+    counts = [len(message.predictions) for message in received]
+    assert counts == [0, 2, 2, 0, 2]
+    last = received[-1]
+    assert last.model == 'cvm' and [p.id for p in last.predictions] == [1, 2]
+    mean = last.predictions[0].mean
+    assert (mean[-1].x, mean[-1].y) == pytest.approx((1.1, 1.0))  # x = 0.1 at step 1, 1 m/s for 1 s
+    variances = np.array(last.predictions[0].covariance).reshape(-1, 2, 2)
+    assert (np.diff(variances[:, 0, 0]) > 0).all()  # CVM with q = 0.3: growing
+
+
+def test_predict_service_answers_and_rejects_bad_requests(predictor_graph, spin_until) -> None:
+    _, _, client = predictor_graph
+    assert spin_until([], client.service_is_ready)
+
+    def call(request: Predict.Request) -> Predict.Response:
+        future = client.call_async(request)
+        assert spin_until([], future.done)
+        return future.result()
+
+    good = Predict.Request(dt=0.1, horizon=3, num_samples=0)
+    good.histories = [AgentHistory(id=5, positions=[Point(x=0.0), Point(x=0.1), Point(x=0.2)])]
+    response = call(good)
+    assert response.success and [p.id for p in response.predictions.predictions] == [5]
+    assert response.predictions.predictions[0].mean[-1].x == pytest.approx(0.5)
+
+    short = Predict.Request(dt=0.1, horizon=3, histories=[AgentHistory(id=5, positions=[Point(x=0.0)])])
+    nan = Predict.Request(dt=0.1, horizon=3, histories=[AgentHistory(id=5, positions=[Point(x=math.nan)] * 2)])
+    for request in (short, nan, Predict.Request(dt=0.1, horizon=0), Predict.Request(dt=-1.0, horizon=3)):
+        response = call(request)
+        assert not response.success and response.message
