@@ -5,7 +5,7 @@
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 
 run: setup
-	.venv/bin/dynoslam launch --record --no-planner  # the MPC joins once its closed-loop goals are met (issue 4)
+	.venv/bin/dynoslam launch --record
 
 test: setup lint
 	.venv/bin/python -m pytest -n 2

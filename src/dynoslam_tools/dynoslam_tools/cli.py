@@ -27,6 +27,10 @@ PACKAGE_COMMANDS: dict[str, tuple[str, str, str, str]] = {
                  'generate the simulated pedestrian dataset (Parquet)'),
     'ethucy': ('dynoslam_predictor.ethucy', 'add_ethucy_arguments', 'run_ethucy',
                'leave-one-scene-out forecasting on ETH/UCY'),
+    'train': ('dynoslam_predictor.training', 'add_train_arguments', 'run_train',
+              'train the MLP or GAT predictor on a generated dataset (CPU)'),
+    'bench predictor': ('dynoslam_predictor.bench', 'add_bench_arguments', 'run_bench',
+                        'forecast latency of every model (stochastic GAT: samples x pedestrians x steps)'),
 }
 
 
@@ -56,8 +60,7 @@ def _parameter_overrides(items: list[str]) -> dict[str, dict[str, str]]:
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
-    """Run the node graph (simulator, backend, planner) on one scenario, optionally recording every topic."""
-    from dynoslam_sim.scenario import generate_scenario
+    """Run the node graph (simulator, backend, predictor, planner) on one scenario, optionally recorded."""
     from dynoslam_tools.launcher import Launcher, ProcessSpec, node_command
 
     overrides = _parameter_overrides(args.param)
@@ -77,28 +80,9 @@ def cmd_launch(args: argparse.Namespace) -> int:
         ProcessSpec('hsfm_sim', node_command('dynoslam_sim.hsfm_sim_node', sim_parameters, False), ends_launch=True)
     ]
     if backends:
-        count = int(sim_parameters.get('num_pedestrians', -1))
-        scenario = generate_scenario(int(sim_parameters['seed']), num_pedestrians=count if count >= 0 else None)
-        slam_parameters: dict[str, object] = {
-            'initial_pose': [float(v) for v in scenario.robot_start],  # the map frame is the simulator's
-            'publish_after_subscribers': recorders,
-            **overrides.pop('dynamic_slam', {}),
-        }
-        specs.append(
-            ProcessSpec('dynamic_slam', node_command('dynoslam_backend.dynamic_slam_node', slam_parameters, True))
-        )
-        if not args.no_planner:  # its first cmd_vel switches the simulator's autopilot off
-            planner_parameters: dict[str, object] = {
-                'goal': [float(v) for v in scenario.robot_goal],
-                **overrides.pop('mpc_planner', {}),
-            }
-            specs.append(
-                ProcessSpec('mpc_planner', node_command('dynoslam_planner.mpc_planner_node', planner_parameters, True))
-            )
+        specs += _graph_specs(args, overrides, sim_parameters, recorders)
     if overrides:
-        known = ['hsfm_sim', 'dynamic_slam'] if backends else ['hsfm_sim']
-        known += ['mpc_planner'] if backends and not args.no_planner else []
-        raise SystemExit(f'error: unknown node(s) in overrides: {sorted(overrides)} (known: {", ".join(known)})')
+        raise SystemExit(f'error: unknown node(s) in overrides: {sorted(overrides)} (known: {", ".join(_nodes(args))})')
     if bag is not None:
         specs.append(
             ProcessSpec(
@@ -109,6 +93,43 @@ def cmd_launch(args: argparse.Namespace) -> int:
     result = {'exit_code': code, 'logs': str(args.log_dir / run_name), 'bag': str(bag) if bag else None}
     _emit(result, args.json)
     return code
+
+
+def _nodes(args: argparse.Namespace) -> list[str]:
+    """The nodes ``launch`` starts besides the recorder."""
+    if args.no_backend:
+        return ['hsfm_sim']
+    return ['hsfm_sim', 'dynamic_slam'] + ([] if args.no_predictor else ['motion_predictor']) + (
+        [] if args.no_planner else ['mpc_planner'])
+
+
+def _graph_specs(
+    args: argparse.Namespace, overrides: dict[str, dict[str, str]], sim: dict[str, object], recorders: int
+) -> list[Any]:
+    """Backend, predictor and planner of ``launch`` (``overrides`` of theirs are consumed)."""
+    from dynoslam_sim.scenario import generate_scenario
+    from dynoslam_tools.launcher import ProcessSpec, node_command
+
+    count = int(sim.get('num_pedestrians', -1))
+    scenario = generate_scenario(int(sim['seed']), num_pedestrians=count if count >= 0 else None)
+    slam_parameters: dict[str, object] = {
+        'initial_pose': [float(v) for v in scenario.robot_start],  # the map frame is the simulator's
+        'publish_after_subscribers': recorders + int(not args.no_predictor),  # the predictor reads both outputs
+        'publish_predictions': args.no_predictor,  # else motion_predictor publishes the forecasts
+        **overrides.pop('dynamic_slam', {}),
+    }
+    specs = [ProcessSpec('dynamic_slam', node_command('dynoslam_backend.dynamic_slam_node', slam_parameters, True))]
+    if not args.no_predictor:
+        parameters = {
+            'model': args.model, 'publish_after_subscribers': recorders, **overrides.pop('motion_predictor', {})
+        }
+        specs.append(
+            ProcessSpec('motion_predictor', node_command('dynoslam_predictor.motion_predictor_node', parameters, True))
+        )
+    if not args.no_planner:  # its first cmd_vel switches the simulator's autopilot off
+        parameters = {'goal': [float(v) for v in scenario.robot_goal], **overrides.pop('mpc_planner', {})}
+        specs.append(ProcessSpec('mpc_planner', node_command('dynoslam_planner.mpc_planner_node', parameters, True)))
+    return specs
 
 
 def cmd_record(args: argparse.Namespace) -> int:
@@ -187,6 +208,9 @@ def _summary_rows(summary: dict[str, Any]) -> list[str]:
     return rows
 
 
+LEARNED_MODELS = ('mlp', 'gat', 'gat_stochastic')
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Backend accuracy, consistency, forecasts and timing over seeded episodes, in-process."""
     from functools import partial
@@ -195,23 +219,42 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from dynoslam_backend.graph import BackendConfig, MotionPrior
     from dynoslam_sim.sensors import SensorConfig
 
+    learned = args.prior in LEARNED_MODELS
     protocols = ('windowed', 'online') if args.protocol == 'both' else (args.protocol,)
+    if learned and 'windowed' in protocols:
+        print('[dynoslam evaluate] learned priors: online protocol only (the windowed solver has no predictor)')
+        protocols = ('online',)
+    sensors = SensorConfig(field_of_view=args.field_of_view, miss_probability=args.miss_probability)
+    prior = MotionPrior.LEARNED if learned else MotionPrior(args.prior)
     config = EvaluationConfig(
-        backend=BackendConfig(motion_prior=MotionPrior(args.prior), window_steps=args.window, huber_k=args.huber),
-        sensors=SensorConfig(field_of_view=args.field_of_view, miss_probability=args.miss_probability),
+        backend=BackendConfig(motion_prior=prior, window_steps=args.window, huber_k=args.huber),
+        sensors=sensors,
         num_pedestrians=args.pedestrians,
         protocols=protocols,
     )
     seeds = list(range(args.seed, args.seed + args.episodes))
-    results = _map_with_progress(partial(evaluate_episode, config=config), seeds, args.workers, 'evaluate')
-    summary = {'prior': args.prior, 'protocols': list(protocols), 'seeds': [seeds[0], seeds[-1]],
+    load_recording, make_forecaster = None, None
+    if args.data:
+        from dynoslam_predictor.dataset import load_recording, split_seeds
+
+        seeds = split_seeds(args.data, 'test')[: args.episodes]
+        load_recording = partial(load_recording, args.data, sensors=sensors)
+    if learned:
+        from dynoslam_predictor.slam_priors import make_learned_forecaster
+
+        make_forecaster = partial(make_learned_forecaster, args.prior)
+    episode = partial(evaluate_episode, config=config, make_forecaster=make_forecaster, load_recording=load_recording)
+    results = _map_with_progress(episode, seeds, args.workers, 'evaluate')
+    source = f'dataset {args.data} (test split)' if args.data else 'simulated (go-to-goal robot)'
+    summary = {'prior': args.prior, 'protocols': list(protocols), 'episodes_from': source,
+               'seeds': [seeds[0], seeds[-1]], 'field_of_view': args.field_of_view,
+               'miss_probability': args.miss_probability,
                **summarize(results, config.backend), **_machine()}
     table = '| metric | mean | 95 % interval |\n|---|---|---|\n' + '\n'.join(_summary_rows(summary))
     print(table, file=sys.stderr if args.json else sys.stdout)
     if args.write:
         settings = {k: v for k, v in summary.items() if not isinstance(v, dict | list) or k in ('seeds', 'protocols')}
-        _write_report(args.write, f'Backend evaluation: prior {args.prior}, {args.episodes} episodes', settings,
-                      table)
+        _write_report(args.write, f'Backend evaluation: prior {args.prior}, {len(seeds)} episodes', settings, table)
     if args.json:
         _emit(summary, True)
     return 0
@@ -311,10 +354,16 @@ def _episode_options(parser: argparse.ArgumentParser, episodes: int) -> None:
 
 
 def _run_package_command(args: argparse.Namespace) -> int:
-    module, _, run, _ = PACKAGE_COMMANDS[args.command]
+    module, _, run, title = PACKAGE_COMMANDS[_command_name(args)]
     result = getattr(importlib.import_module(module), run)(args)
+    if getattr(args, 'write', None):
+        _write_report(args.write, title[0].upper() + title[1:], {**result, **_machine()})
     _emit(result, getattr(args, 'json', False))
     return 0
+
+
+def _command_name(args: argparse.Namespace) -> str:
+    return args.command if args.command != 'bench' else f'bench {args.target}'
 
 
 def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
@@ -335,6 +384,11 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     launch.add_argument(
         '--no-planner', action='store_true', help='run without mpc_planner (the simulator autopilot drives)'
     )
+    launch.add_argument(
+        '--no-predictor', action='store_true', help='run without motion_predictor (the backend publishes CVM forecasts)'
+    )
+    launch.add_argument('--model', choices=['cvm', 'mlp', 'gat', 'gat_stochastic'], default='gat_stochastic',
+                        help="motion_predictor's model (default gat_stochastic, shipped weights)")
     launch.add_argument('--bag-dir', type=Path, default=DEFAULT_BAG_DIR, help='where bags go (default bags/)')
     launch.add_argument('--log-dir', type=Path, default=Path('log'), help='where node logs go (default log/)')
     launch.add_argument('--name', help='name of the run: bag and log directory (default dynoslam_TIME_seedS)')
@@ -401,7 +455,9 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
 
     evaluate = command('evaluate', cmd_evaluate, 'evaluate the backend on seeded simulated episodes')
     _episode_options(evaluate, episodes=100)
-    evaluate.add_argument('--prior', choices=['none', 'cvm'], default='cvm', help='pedestrian motion prior')
+    evaluate.add_argument('--prior', choices=['none', 'cvm', *LEARNED_MODELS], default='cvm',
+                          help='pedestrian motion prior (learned ones from the shipped weights)')
+    evaluate.add_argument('--data', type=Path, help="episodes of this dataset's test split instead of simulating")
     evaluate.add_argument('--protocol', choices=['windowed', 'online', 'both'], default='both')
     evaluate.add_argument('--window', type=int, default=20, help='window length in steps')
     evaluate.add_argument('--huber', type=float, default=0.0, help='Huber threshold for detections (0: off)')
@@ -411,17 +467,25 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     _report_options(evaluate)
 
     for name, (module, add_arguments, _, help_text) in PACKAGE_COMMANDS.items():
-        package_command = command(name, _run_package_command, help_text)
+        if name.startswith('bench '):
+            package_command = bench_sub.add_parser(name.removeprefix('bench '), help=help_text)
+            package_command.set_defaults(bench_handler=_run_package_command)
+        else:
+            package_command = command(name, _run_package_command, help_text)
         if name == selected:
             getattr(importlib.import_module(module), add_arguments)(package_command)
+            if name.startswith('bench '):
+                _report_options(package_command)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``dynoslam``."""
     argv = sys.argv[1:] if argv is None else argv
-    args = build_parser(next((a for a in argv if not a.startswith('-')), None)).parse_args(argv)
-    _announce(args.command if args.command != 'bench' else f'bench {args.target}', args)
+    positional = [a for a in argv if not a.startswith('-')]
+    args = build_parser(' '.join(positional[:2]) if positional[:1] == ['bench'] else next(iter(positional), None)
+                        ).parse_args(argv)
+    _announce(_command_name(args), args)
     return args.handler(args)
 
 
