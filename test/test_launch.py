@@ -27,7 +27,8 @@ def message_counts(bag: Path) -> dict[str, int]:
 
 def in_tmp(tmp_path: Path, *args: str) -> list[str]:
     """``launch`` arguments with bags and logs of a run named ``run`` under ``tmp_path``."""
-    return ['launch', '--bag-dir', str(tmp_path / 'bags'), '--log-dir', str(tmp_path / 'logs'), '--name', 'run', *args]
+    logs = ('--bag-dir', str(tmp_path / 'bags'), '--log-dir', str(tmp_path / 'logs'), '--name', 'run')
+    return ['launch', *logs, '--model', 'cvm', *args]  # the light model: these tests are about the processes
 
 
 def test_episode_is_recorded_and_the_launch_ends_with_it(ros_env, tmp_path) -> None:

@@ -130,16 +130,22 @@ class Launcher:
         return clean
 
     def _stop_child(self, child: _Child) -> bool:
+        """Stop one child; clean if it exits 0, or dies of our SIGINT before it handles it (still importing)."""
         process = child.process
+        sent = []
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
             if process.poll() is not None:
                 break
             os.killpg(process.pid, sig)
+            sent.append(sig)
             try:
                 process.wait(timeout=STOP_TIMEOUT_S)
             except subprocess.TimeoutExpired:
                 self._say(f'{child.spec.name} did not stop on {sig.name}')
         code = process.wait()
+        if code == -signal.SIGINT and sent == [signal.SIGINT]:
+            self._say(f'{child.spec.name} stopped by SIGINT while starting')
+            return True
         if code != 0:
             self._say(f'{child.spec.name} ended with code {code}')
         return code == 0
