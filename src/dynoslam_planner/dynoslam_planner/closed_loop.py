@@ -10,6 +10,8 @@ forecast with propagated covariance.
 
 from __future__ import annotations
 
+from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -25,7 +27,11 @@ from dynoslam_sim.simulation import GroundTruth, Simulation, SimulationConfig, S
 from dynoslam_tools import metrics
 
 PERCEPTIONS = ('ground_truth', 'slam')
-PREDICTORS = ('none', 'cvm')
+PREDICTORS = ('none', 'cvm', 'learned')  # learned: a forecaster passed to run_episode
+HISTORY_LENGTH = 8  # perceived positions kept per pedestrian for a learned forecaster
+
+Forecaster = Callable[[list[int], np.ndarray, np.ndarray | None, int], list[Obstacle]]
+"""(ids, histories (P, L, 2) NaN-padded, robot history (L, 2) or None, horizon) -> one obstacle per id."""
 
 
 @dataclass(frozen=True)
@@ -76,8 +82,29 @@ def _obstacles(pedestrians: list[PedestrianEstimate], config: ClosedLoopConfig, 
     return obstacles
 
 
-def run_episode(seed: int, config: ClosedLoopConfig) -> dict[str, object]:
-    """One seeded episode in closed loop; outcome, distances and planner timing."""
+def _history_arrays(
+    tracks: dict[int, deque], robot: deque
+) -> tuple[list[int], np.ndarray, np.ndarray | None]:
+    """The pedestrians with two positions or more, NaN-padded to HISTORY_LENGTH, and the robot's history."""
+    ids = sorted(p for p, track in tracks.items() if len(track) >= 2)
+    positions = np.full((len(ids), HISTORY_LENGTH, 2), np.nan)
+    for row, pedestrian in enumerate(ids):
+        positions[row, HISTORY_LENGTH - len(tracks[pedestrian]) :] = np.array(tracks[pedestrian])
+    return ids, positions, np.array(robot) if len(robot) == HISTORY_LENGTH else None
+
+
+def run_episode(
+    seed: int, config: ClosedLoopConfig, make_forecaster: Callable[[], Forecaster] | None = None
+) -> dict[str, object]:
+    """One seeded episode in closed loop; outcome, distances and planner timing.
+
+    With ``predictor == 'learned'``, ``make_forecaster()`` gives the forecaster of the perceived histories.
+    """
+    if (config.predictor == 'learned') != (make_forecaster is not None):
+        raise ValueError("a forecaster goes with predictor 'learned' and only with it")
+    forecaster = make_forecaster() if make_forecaster else None
+    tracks: dict[int, deque] = {}
+    robot_track: deque = deque(maxlen=HISTORY_LENGTH)
     scenario = generate_scenario(seed)
     sim = Simulation(scenario, SimulationConfig(max_duration=config.max_duration))
     planner = MpcPlanner(config.planner)
@@ -105,7 +132,16 @@ def run_episode(seed: int, config: ClosedLoopConfig) -> dict[str, object]:
             estimate = slam.update(StepInput(observation.time_ns, measured, detections_input(observation.detections)))
             pose, pedestrians = estimate.robot_pose, [p for p in estimate.pedestrians if p.detected]
         believed_at_goal |= bool(np.hypot(*(pose[:2] - scenario.robot_goal)) < sim.config.goal_radius)
-        plan = planner.plan(pose, scenario.robot_goal, _obstacles(pedestrians, config, dt), command)
+        tracks = {p.pedestrian: tracks.get(p.pedestrian, deque(maxlen=HISTORY_LENGTH)) for p in pedestrians}
+        for pedestrian in pedestrians:
+            tracks[pedestrian.pedestrian].append(pedestrian.position.copy())
+        robot_track.append(np.array(pose[:2]))
+        if forecaster is None:
+            obstacles = _obstacles(pedestrians, config, dt)
+        else:
+            ids, histories, robot_history = _history_arrays(tracks, robot_track)
+            obstacles = forecaster(ids, histories, robot_history, config.planner.horizon) if ids else []
+        plan = planner.plan(pose, scenario.robot_goal, obstacles, command)
         solve_times.append(plan.solve_time_s)
         fallbacks += plan.status != 'optimal'
         command = (plan.speed, plan.angular_speed)

@@ -54,3 +54,22 @@ def make_learned_forecaster(model: str, num_samples: int = 32, threads: int = 1)
 
     torch.set_num_threads(threads)
     return LearnedForecaster(load_predictor(model, dt=0.1), num_samples=num_samples)
+
+
+def make_planner_forecaster(model: str, num_samples: int = 32, dt: float = 0.1, threads: int = 1):
+    """The shipped ``model`` as the closed loop's forecaster: perceived histories -> one obstacle each."""
+    import torch
+
+    from dynoslam_planner.mpc import Obstacle
+    from dynoslam_predictor.models import CvmPredictor, load_predictor
+    from dynoslam_predictor.service import ForecastService, ServiceConfig
+
+    torch.set_num_threads(threads)
+    predictor = CvmPredictor(acceleration_density=0.3) if model == 'cvm' else load_predictor(model, dt=dt)
+    service = ForecastService(predictor, ServiceConfig(num_samples=num_samples))
+
+    def forecast(ids: list[int], histories, robot, horizon: int) -> list[Obstacle]:
+        _, forecasts, _ = service.forecast(ids, History(histories, dt, robot), horizon)
+        return [Obstacle(f.means, f.covariances) for f in forecasts]
+
+    return forecast

@@ -286,9 +286,17 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     from dynoslam_planner.mpc import PlannerConfig
 
     planner = PlannerConfig() if args.confidence is None else PlannerConfig(confidence=args.confidence)
-    config = ClosedLoopConfig(perception=args.perception, predictor=args.predictor, planner=planner)
+    learned = args.predictor in LEARNED_MODELS
+    predictor = 'learned' if learned else args.predictor
+    config = ClosedLoopConfig(perception=args.perception, predictor=predictor, planner=planner)
+    make_forecaster = None
+    if learned:
+        from dynoslam_predictor.slam_priors import make_planner_forecaster
+
+        make_forecaster = partial(make_planner_forecaster, args.predictor)
     seeds = list(range(args.seed, args.seed + args.episodes))
-    results = _map_with_progress(partial(run_episode, config=config), seeds, args.workers, 'closed-loop')
+    episode = partial(run_episode, config=config, make_forecaster=make_forecaster)
+    results = _map_with_progress(episode, seeds, args.workers, 'closed-loop')
     summary = {'perception': args.perception, 'predictor': args.predictor, 'confidence': planner.confidence,
                'seeds': [seeds[0], seeds[-1]], **summarize(results), **_machine()}
     table = '| metric | mean | 95 % interval |\n|---|---|---|\n' + '\n'.join(_summary_rows(summary))
@@ -448,7 +456,8 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     closed = command('closed-loop', cmd_closed_loop, 'navigate seeded episodes in closed loop with the MPC')
     _episode_options(closed, episodes=200)
     closed.add_argument('--perception', choices=['ground_truth', 'slam'], default='slam')
-    closed.add_argument('--predictor', choices=['none', 'cvm'], default='cvm')
+    closed.add_argument('--predictor', choices=['none', 'cvm', *LEARNED_MODELS], default='cvm',
+                        help='forecasts: none, the backend CVM, or a shipped model on the perceived histories')
     closed.add_argument('--confidence', type=float,
                         help="probability mass of each forecast kept clear (default: the planner's, 1 sigma)")
     _report_options(closed)
