@@ -84,9 +84,15 @@ class Window(NamedTuple):
     step: int  # t, the row of the last observed position in the scene
 
 
+WORKPLACE_DATA = Path('/work/shared/data/ethucy')  # where the workplace keeps it, for clones made elsewhere
+
+
 def default_data_dir() -> Path:
-    """$DYNOSLAM_ETHUCY, else ``<repo>/../shared/data/ethucy``."""
-    return Path(os.environ.get(DATA_ENV) or Path(__file__).resolve().parents[3].parent / 'shared/data/ethucy')
+    """$DYNOSLAM_ETHUCY, else ``<repo>/../shared/data/ethucy`` if it exists, else the workplace's copy."""
+    if os.environ.get(DATA_ENV):
+        return Path(os.environ[DATA_ENV])
+    beside = Path(__file__).resolve().parents[3].parent / 'shared/data/ethucy'
+    return beside if beside.is_dir() else WORKPLACE_DATA
 
 
 def load_scene(path: str | Path) -> Trajectories:
