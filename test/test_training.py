@@ -23,10 +23,8 @@ def scenes() -> list:
 
 
 def test_a_few_steps_lower_the_loss_and_write_a_card(scenes: list, tmp_path: Path) -> None:
-    config = TrainingConfig(
-        horizon=10, max_steps=40, eval_every=10, batch_size=8, val_windows=40, noise_steps=3, noise_samples=4,
-        num_samples=8, learning_rate=5e-3,
-    )
+    small = {'eval_every': 10, 'batch_size': 8, 'val_windows': 40, 'noise_samples': 4, 'num_samples': 8}
+    config = TrainingConfig(horizon=10, max_steps=40, noise_steps=3, learning_rate=5e-3, **small)
     predictor, card = train('gat', scenes, scenes, seed=0, config=config, progress=False)
     assert isinstance(predictor, GatPredictor)
     validation = card['metrics']['validation']
@@ -46,8 +44,9 @@ def test_a_few_steps_lower_the_loss_and_write_a_card(scenes: list, tmp_path: Pat
 
 
 def test_training_is_seeded(scenes: list) -> None:
-    config = TrainingConfig(horizon=5, max_steps=6, eval_every=3, batch_size=4, val_windows=10, noise_steps=0,
-                            calibrate=False)
+    config = TrainingConfig(
+        horizon=5, max_steps=6, eval_every=3, batch_size=4, val_windows=10, noise_steps=0, calibrate=False
+    )
     first, _ = train('mlp', scenes[:1], scenes[1:], seed=5, config=config, progress=False)
     second, _ = train('mlp', scenes[:1], scenes[1:], seed=5, config=config, progress=False)
     for a, b in zip(first.net.state_dict().values(), second.net.state_dict().values(), strict=True):

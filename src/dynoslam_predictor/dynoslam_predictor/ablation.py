@@ -18,6 +18,7 @@ from pathlib import Path
 
 import torch
 
+from dynoslam_predictor.evaluation import evaluate
 from dynoslam_predictor.network import NOISE_ROWS
 from dynoslam_predictor.training import Trainer, TrainingConfig
 
@@ -33,8 +34,6 @@ START, END = '<!-- ablation:start -->', '<!-- ablation:end -->'
 
 def mean_row(name: str, trainer: Trainer) -> dict:
     """Validation accuracy of a trained variant."""
-    from dynoslam_predictor.evaluation import evaluate
-
     config = trainer.config
     return {'variant': name} | evaluate(trainer.net, trainer.val, trainer.val_rows, config.metric_times)
 

@@ -79,10 +79,6 @@ class SceneState:
             robot_present=repeat(self.robot_present, 0),
         )
 
-    def positions_last(self) -> Tensor:
-        """Positions as (G, A, 2)."""
-        return self.positions.permute(1, 2, 0)
-
 
 def state_from_positions(past: np.ndarray, robot_past: np.ndarray | None, dt: float) -> SceneState:
     """State from past positions (G, A, H + 1, 2), NaN where unknown, and robot positions (G, >= 2, 2) or None.

@@ -113,7 +113,7 @@ class Trainer:
         progress: bool,
     ) -> None:
         torch.manual_seed(seed)
-        self.config, self.seed = config, seed
+        self.model, self.config, self.seed = model, config, seed
         self.rng = np.random.default_rng(seed)
         self.generator = torch.Generator().manual_seed(seed)
         self.net = MotionNet(config.network(model))
@@ -134,7 +134,7 @@ class Trainer:
         optimiser = torch.optim.Adam(self.net.parameters(), lr=config.learning_rate)
         best, best_state, best_step, stale, losses = np.inf, copy.deepcopy(self.net.state_dict()), 0, 0, []
         deadline = time.monotonic() + 60.0 * config.max_minutes
-        bar = tqdm(total=config.max_steps, desc=f'train {self.net_kind}', file=sys.stderr, disable=not self.progress)
+        bar = tqdm(total=config.max_steps, desc=f'train {self.model}', file=sys.stderr, disable=not self.progress)
         for step in range(1, config.max_steps + 1):
             loss = rollout_loss(self.net, self._random_batch())
             optimiser.zero_grad()
@@ -165,10 +165,6 @@ class Trainer:
             'first_train_loss': float(np.mean(losses[:10])),
             'final_train_loss': float(np.mean(losses[-10:])),
         }
-
-    @property
-    def net_kind(self) -> str:
-        return 'gat' if self.net.config.attention else 'mlp'
 
     def fit_noise(self) -> dict[str, float]:
         """Train the noise rows of the output layer alone by the Monte-Carlo Gaussian NLL."""
