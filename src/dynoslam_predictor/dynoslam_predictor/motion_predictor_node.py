@@ -26,9 +26,8 @@ from visualization_msgs.msg import MarkerArray
 from dynoslam_msgs.msg import AgentStateArray, PredictionArray
 from dynoslam_msgs.srv import Predict
 from dynoslam_predictor.histories import HistoryBuffer, history_length, padded
-from dynoslam_predictor.interface import History, Predictor
-from dynoslam_predictor.models import CvmPredictor, load_predictor
-from dynoslam_predictor.service import ForecastService, ServiceConfig
+from dynoslam_predictor.interface import History
+from dynoslam_predictor.service import ForecastService, ServiceConfig, make_predictor
 from dynoslam_tools.node_runner import run_node
 from dynoslam_tools.outbox import Outbox
 from dynoslam_tools.parameters import declare_defaults
@@ -43,13 +42,6 @@ WARN_PERIOD_S = 2.0
 MAX_SERVICE_HORIZON = 100
 MAX_SERVICE_SAMPLES = 256
 ROBOT_POSES_KEPT = 50
-
-
-def make_predictor(p: dict[str, Any]) -> Predictor:
-    """The model of the node's parameters (CVM with the configured acceleration density)."""
-    if p['model'] == 'cvm':
-        return CvmPredictor(acceleration_density=p['cvm_acceleration_density'])
-    return load_predictor(p['model'], Path(p['weights_dir']) if p['weights_dir'] else None, p['dt'])
 
 
 def request_history(request: Predict.Request) -> tuple[list[int], History] | str:
@@ -76,7 +68,9 @@ class MotionPredictorNode(Node):
         super().__init__('motion_predictor', **node_options)
         self.params = p = declare_defaults(self, 'dynoslam_predictor')
         config = ServiceConfig(p['horizon'], p['num_samples'], p['min_variance'], p['cvm_acceleration_density'])
-        self.core = ForecastService(make_predictor(p), config, p['seed'])
+        weights = Path(p['weights_dir']) if p['weights_dir'] else None
+        predictor = make_predictor(p['model'], weights, p['dt'], p['cvm_acceleration_density'])
+        self.core = ForecastService(predictor, config, p['seed'])
         self.buffer = HistoryBuffer(history_length(self.core.predictor), p['dt'])
         self.robot_poses: dict[int, np.ndarray] = {}
         self.outbox = Outbox(

@@ -9,12 +9,22 @@ symmetrised and get ``min_variance`` on the diagonal, so every published one is 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from dynoslam_predictor.interface import Forecast, History, Predictor
-from dynoslam_predictor.models import CvmPredictor
+from dynoslam_predictor.models import CvmPredictor, load_predictor
 from dynoslam_tools.prediction_messages import PedestrianForecast
+
+
+def make_predictor(
+    model: str, weights_dir: Path | None = None, dt: float = 0.1, cvm_acceleration_density: float = 0.3
+) -> Predictor:
+    """``model`` by name: CVM with the given acceleration density, or the learned one (shipped weights by default)."""
+    if model == 'cvm':
+        return CvmPredictor(acceleration_density=cvm_acceleration_density)
+    return load_predictor(model, weights_dir, dt)
 
 
 @dataclass(frozen=True)

@@ -61,12 +61,10 @@ def make_planner_forecaster(model: str, num_samples: int = 32, dt: float = 0.1, 
     import torch
 
     from dynoslam_planner.mpc import Obstacle
-    from dynoslam_predictor.models import CvmPredictor, load_predictor
-    from dynoslam_predictor.service import ForecastService, ServiceConfig
+    from dynoslam_predictor.service import ForecastService, ServiceConfig, make_predictor
 
     torch.set_num_threads(threads)
-    predictor = CvmPredictor(acceleration_density=0.3) if model == 'cvm' else load_predictor(model, dt=dt)
-    service = ForecastService(predictor, ServiceConfig(num_samples=num_samples))
+    service = ForecastService(make_predictor(model, dt=dt), ServiceConfig(num_samples=num_samples))
 
     def forecast(ids: list[int], histories, robot, horizon: int) -> list[Obstacle]:
         _, forecasts, _ = service.forecast(ids, History(histories, dt, robot), horizon)
