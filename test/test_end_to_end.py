@@ -18,6 +18,7 @@ def test_recorded_estimates_are_the_core_run_on_the_recorded_sensing(ros_env, tm
             'launch',
             *('--seed', str(SEED), '--rate', '5', '--record', '-p', 'hsfm_sim.max_duration:=3.0'),
             *('--model', 'cvm'),  # the light model: the stochastic GAT does not keep up at 5x real time
+            *('-p', 'motion_predictor.max_forecast_lag:=0.0'),  # forecast every step, however late
             *('--bag-dir', str(tmp_path / 'bags'), '--log-dir', str(tmp_path / 'logs'), '--name', 'run'),
         ],
         ros_env,

@@ -18,7 +18,8 @@ LEARNED = {'motion_prior': 'learned', 'publish_predictions': False}
 
 def test_learned_priors_match_the_in_process_forecaster_and_survive_a_dead_predictor(ros_context, spin_until) -> None:
     backend = make_backend(ros_context, **LEARNED)
-    predictor = MotionPredictorNode(context=ros_context, parameter_overrides=[Parameter('model', value='cvm')])
+    overrides = [Parameter('model', value='cvm'), Parameter('max_forecast_lag', value=0.0)]  # stamps from 0 s
+    predictor = MotionPredictorNode(context=ros_context, parameter_overrides=overrides)
     probe = Probe(ros_context)
     inputs = (probe.odom_pub, probe.detections_pub)
     assert spin_until(

@@ -84,7 +84,12 @@ def pedestrians_message(step: int, *ids: int) -> AgentStateArray:
 @pytest.fixture
 def predictor_graph(ros_context, spin_until):
     node = MotionPredictorNode(
-        context=ros_context, parameter_overrides=[Parameter('model', value='cvm'), Parameter('horizon', value=10)]
+        context=ros_context,
+        parameter_overrides=[
+            Parameter('model', value='cvm'),
+            Parameter('horizon', value=10),
+            Parameter('max_forecast_lag', value=0.0),  # stamps from 0 s against the wall clock: never late
+        ],
     )
     probe = Node('probe', context=ros_context)
     received: list[PredictionArray] = []
@@ -135,3 +140,21 @@ def test_predict_service_answers_and_rejects_bad_requests(predictor_graph, spin_
     for request in (short, nan, Predict.Request(dt=0.1, horizon=0), Predict.Request(dt=-1.0, horizon=3)):
         response = call(request)
         assert not response.success and response.message
+
+
+def test_a_lagging_node_extends_the_histories_without_forecasting(ros_context, spin_until) -> None:
+    """Stamps far behind the node clock (a slow model): no forecast is published, the histories still grow."""
+    node = MotionPredictorNode(context=ros_context, parameter_overrides=[Parameter('model', value='cvm')])
+    probe = Node('probe', context=ros_context)
+    received: list[PredictionArray] = []
+    publisher = probe.create_publisher(AgentStateArray, 'slam/pedestrians', STEP_QOS)
+    probe.create_subscription(PredictionArray, 'predictions', received.append, STEP_QOS)
+    assert spin_until(
+        [node, probe], lambda: publisher.get_subscription_count() > 0 and node.count_subscribers('predictions') > 0
+    )
+    for step in range(3):
+        publisher.publish(pedestrians_message(step, 1))
+    assert spin_until([], lambda: node.buffer.time_ns == 2 * DT_NS)
+    assert [float(p[0]) for p in node.buffer.tracks[1]] == pytest.approx([0.1, 0.2]) and received == []
+    node.destroy_node()
+    probe.destroy_node()

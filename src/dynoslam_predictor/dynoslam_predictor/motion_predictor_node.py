@@ -3,6 +3,8 @@
 * Subscribes ``slam/pedestrians`` (and ``slam/robot_pose``, the robot as a neighbour); after each message it
   publishes ``predictions`` (``model`` set to the model that made them) and ``predictions/markers``, held
   back at start-up until each has ``publish_after_subscribers`` subscribers (a recorder), as the backend's.
+  A message more than ``max_forecast_lag`` behind the node clock only extends the histories: a slow model
+  skips stale states instead of queueing behind them (0 forecasts every message).
 * Serves ``predict`` (``dynoslam_msgs/srv/Predict``): forecasts of the histories in the request; a bad
   request gets ``success = false`` and the reason, never an exception.
 
@@ -104,6 +106,10 @@ class MotionPredictorNode(Node):
         for warning in warnings:
             self.warn(warning)
         if not accepted:
+            return
+        lag = (self.get_clock().now().nanoseconds - stamp) * 1e-9
+        if 0.0 < self.params['max_forecast_lag'] < lag:  # behind: keep the history, forecast a newer state
+            self.warn(f'{lag:.2f} s behind the estimates: skipping the forecast of {stamp * 1e-9:.3f} s')
             return
         ids, history = self.buffer.history(self.params['dt'])
         forecasts, model = [], self.core.predictor.name
