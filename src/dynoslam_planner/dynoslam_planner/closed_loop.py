@@ -25,6 +25,7 @@ from dynoslam_planner.mpc import MpcPlanner, Obstacle, PlannerConfig
 from dynoslam_sim.scenario import generate_scenario
 from dynoslam_sim.simulation import GroundTruth, Simulation, SimulationConfig, Status
 from dynoslam_tools import metrics
+from dynoslam_tools.padding import padded
 
 PERCEPTIONS = ('ground_truth', 'slam')
 PREDICTORS = ('none', 'cvm', 'learned')  # learned: a forecaster passed to run_episode
@@ -87,9 +88,7 @@ def _history_arrays(
 ) -> tuple[list[int], np.ndarray, np.ndarray | None]:
     """The pedestrians with two positions or more, NaN-padded to HISTORY_LENGTH, and the robot's history."""
     ids = sorted(p for p, track in tracks.items() if len(track) >= 2)
-    positions = np.full((len(ids), HISTORY_LENGTH, 2), np.nan)
-    for row, pedestrian in enumerate(ids):
-        positions[row, HISTORY_LENGTH - len(tracks[pedestrian]) :] = np.array(tracks[pedestrian])
+    positions = padded([np.array(tracks[p]) for p in ids], HISTORY_LENGTH)
     return ids, positions, np.array(robot) if len(robot) == HISTORY_LENGTH else None
 
 

@@ -13,6 +13,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from dynoslam_predictor.interface import History
+from dynoslam_tools.padding import padded
 
 
 class HistoryBuffer:
@@ -69,15 +70,6 @@ class HistoryBuffer:
         positions = padded([np.array(self.tracks[p]) for p in ids], self.length)
         robot = padded([np.array(self.robot)], self.length)[0] if len(self.robot) >= 2 else None
         return ids, History(positions, dt, robot)
-
-
-def padded(tracks: list[np.ndarray], length: int) -> np.ndarray:
-    """(P, length, 2): each (n_i, 2) track's last ``length`` positions, NaN in front of shorter ones."""
-    positions = np.full((len(tracks), length, 2), np.nan)
-    for row, track in enumerate(tracks):
-        tail = track[-length:]
-        positions[row, length - len(tail) :] = tail
-    return positions
 
 
 def history_length(predictor: object) -> int:

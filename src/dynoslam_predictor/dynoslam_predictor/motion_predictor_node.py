@@ -27,11 +27,12 @@ from visualization_msgs.msg import MarkerArray
 
 from dynoslam_msgs.msg import AgentStateArray, PredictionArray
 from dynoslam_msgs.srv import Predict
-from dynoslam_predictor.histories import HistoryBuffer, history_length, padded
+from dynoslam_predictor.histories import HistoryBuffer, history_length
 from dynoslam_predictor.interface import History
 from dynoslam_predictor.service import ForecastService, ServiceConfig, make_predictor
 from dynoslam_tools.node_runner import run_node
 from dynoslam_tools.outbox import Outbox
+from dynoslam_tools.padding import padded
 from dynoslam_tools.parameters import declare_defaults
 from dynoslam_tools.prediction_messages import prediction_markers, predictions_message
 from dynoslam_tools.qos import STEP_QOS, reliable

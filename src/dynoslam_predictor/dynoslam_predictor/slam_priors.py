@@ -50,10 +50,10 @@ def make_learned_forecaster(model: str, num_samples: int = 32, threads: int = 1)
     """The shipped ``model`` ('cvm', 'mlp', 'gat', 'gat_stochastic') as a forecaster; torch on ``threads``."""
     import torch
 
-    from dynoslam_predictor.models import load_predictor
+    from dynoslam_predictor.service import make_predictor
 
     torch.set_num_threads(threads)
-    return LearnedForecaster(load_predictor(model, dt=0.1), num_samples=num_samples)
+    return LearnedForecaster(make_predictor(model), num_samples=num_samples)
 
 
 def make_planner_forecaster(model: str, num_samples: int = 32, dt: float = 0.1, threads: int = 1):
