@@ -23,8 +23,13 @@ fi
 
 deps=$(digest requirements.lock)
 if ! fresh deps "$deps"; then
+  # PyPI's Linux torch wheel pulls the CUDA libraries: the venv takes about 6.5 GB, pip's downloads 3.5 GB more.
+  free_gb=$(df -Pk "$root" | awk 'NR == 2 { print int($4 / 1048576) }')
+  if (( free_gb < 10 )); then
+    log "warning: only $free_gb GB free on the disk of $root; installing the dependencies needs about 10 GB at peak"
+  fi
   log "installing pinned dependencies from requirements.lock (first time: about 2 minutes, torch is large)"
-  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check -r requirements.lock
+  "$venv/bin/python" -m pip install --quiet --disable-pip-version-check --no-cache-dir -r requirements.lock
   mark deps "$deps"
 fi
 

@@ -247,27 +247,49 @@ def _cvm_factory(fold: str, train: list[Trajectories], val: list[Trajectories]) 
 
 
 def train_fold(
-    model: str, fold: str, train: list[Trajectories], val: list[Trajectories], seed: int, minutes: float
+    model: str,
+    fold: str,
+    train: list[Trajectories],
+    val: list[Trajectories],
+    seed: int,
+    minutes: float,
+    noise_steps: int,
+    save_weights: bool,
 ) -> Predictor:
-    """``model`` trained on one fold's scenes for at most ``minutes`` (8 observed, 12 predicted steps)."""
+    """``model`` trained on one fold's scenes for at most ``minutes`` (8 observed, 12 predicted steps).
+
+    With ``save_weights`` the weights and card go to ``weights_dir(fold)`` (what the shipped factory loads).
+    """
     from dynoslam_predictor.models import predictor_from_state
-    from dynoslam_predictor.training import TrainingConfig
+    from dynoslam_predictor.training import TrainingConfig, save
     from dynoslam_predictor.training import train as fit
 
     config = TrainingConfig(
-        history=OBSERVED - 1, horizon=PREDICTED, metric_times=(DT * PREDICTED / 2, DT * PREDICTED), max_minutes=minutes
+        history=OBSERVED - 1,
+        horizon=PREDICTED,
+        metric_times=(DT * PREDICTED / 2, DT * PREDICTED),
+        max_minutes=minutes,
+        noise_steps=noise_steps,
     )
     print(f'[ethucy] fold {fold}: training {model} on {len(train)} scenes for at most {minutes} min', file=sys.stderr)
-    predictor, card = fit(model.removesuffix('_stochastic'), train, val, seed, config)
+    stem = model.removesuffix('_stochastic')
+    predictor, card = fit(stem, train, val, seed, config)
+    if save_weights:
+        card['data'] |= {'fold': fold, 'train_files': list(FOLDS[fold].train), 'val_files': list(FOLDS[fold].val)}
+        save(predictor, card, weights_dir(fold), stem)
     return predictor_from_state(card, predictor.net.state_dict(), stochastic=model.endswith('_stochastic'))
 
 
-def predictor_factory(model: str, train: bool, seed: int = 0, minutes: float = 4.0) -> PredictorFactory:
+def predictor_factory(
+    model: str, train: bool, seed: int = 0, minutes: float = 4.0, noise_steps: int = 200, save_weights: bool = False
+) -> PredictorFactory:
     """CVM; a learned model trained per fold (``train``) or loaded from its shipped per-fold weights."""
     if model == 'cvm':
         return _cvm_factory
     if train:
-        return functools.partial(train_fold, model, seed=seed, minutes=minutes)
+        return functools.partial(
+            train_fold, model, seed=seed, minutes=minutes, noise_steps=noise_steps, save_weights=save_weights
+        )
 
     def shipped(fold: str, train_scenes: list[Trajectories], val_scenes: list[Trajectories]) -> Predictor:
         from dynoslam_predictor.models import load_predictor
@@ -288,6 +310,8 @@ def add_ethucy_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--folds', nargs='+', choices=tuple(FOLDS), default=list(FOLDS), help='default: all five')
     parser.add_argument('--seed', type=int, default=0, help='training seed; window at step t samples with seed + t')
     parser.add_argument('--minutes', type=float, default=4.0, help='training budget per fold with --train')
+    parser.add_argument('--noise-steps', type=int, default=200, help='noise-head steps per fold with --train')
+    parser.add_argument('--save', action='store_true', help='with --train: write the weights as the shipped ones')
     parser.add_argument('--samples', type=int, default=20, help='samples of a stochastic model (best-of-N)')
     parser.add_argument('--json', action='store_true')
 
@@ -323,11 +347,13 @@ def format_table(result: dict[str, Any]) -> str:
 def run_ethucy(args: argparse.Namespace) -> dict[str, Any]:
     """``dynoslam ethucy``: evaluate, print the table (to stderr with --json) and return the result."""
     data_dir = args.data or default_data_dir()
-    factory = predictor_factory(args.model, args.train, args.seed, args.minutes)
+    factory = predictor_factory(args.model, args.train, args.seed, args.minutes, args.noise_steps, args.save)
     samples = args.samples if args.model.endswith('_stochastic') else 0  # deterministic models: no sampling
     result = evaluate(factory, args.folds, samples, args.seed, data_dir)
     if args.model != 'cvm':
         result['relative'] = _relative_to_cvm(result, evaluate(_cvm_factory, args.folds, 0, args.seed, data_dir))
     print(format_table(result), file=sys.stderr if args.json else sys.stdout, flush=True)
     settings = {'model': args.model, 'train': args.train, 'seed': args.seed, 'samples': samples}
+    if args.train:
+        settings |= {'minutes': args.minutes, 'noise_steps': args.noise_steps}
     return {**settings, 'observed': OBSERVED, 'predicted': PREDICTED, 'dt': DT, 'data': str(data_dir), **result}
