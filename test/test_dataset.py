@@ -203,3 +203,58 @@ def test_recording_replays_the_episode_into_the_backend_with_a_learned_forecaste
     result = evaluate_online(recording, config, LearnedForecaster(CvmPredictor()))
     assert result['online_robot_rmse'] < 0.1 and result['online_lm_rmse'] < 0.3
     assert result['online_pred_rmse_10'] > 0.0 and len(result['forecast_latencies_s']) == len(recording.inputs)
+
+
+def test_estimated_histories_are_the_forecasters_input_with_true_futures(directory: Path) -> None:
+    """Windows cut from an online backend run: estimated pasts near the truth, true futures, cached arrays."""
+    from dynoslam_predictor.dataset import load_recording
+    from dynoslam_predictor.estimated import ExtractionConfig, HistoryWindows, episode_windows, extract
+
+    config = ExtractionConfig(history=3, horizon=5, stride=3, degraded_fraction=0.0)
+    recording = load_recording(directory, SEEDS[0])
+    windows = episode_windows(recording, config)
+    assert 0 < len(windows) <= len(recording.inputs) // 3 + 1
+    past, future, robot = windows[-1]
+    assert past.shape[1:] == (4, 2) and future.shape[1:] == (5, 2) and robot.shape == (2, 2)
+    now = past[:, -1]
+    finite = np.isfinite(future[:, 0]).all(axis=1)
+    assert finite.any() and np.all(np.linalg.norm(future[finite, 0] - now[finite], axis=1) < 0.5)
+    truth_positions = {tuple(np.round(p, 6)) for t in recording.truth for p in t.positions}
+    assert tuple(np.round(now[0], 6)) not in truth_positions  # an estimate, not a copy of the truth
+
+    extracted = extract(directory, SEEDS, config)
+    again = extract(directory, SEEDS, config)  # from the cache
+    assert len(extracted) > len(windows) and (extracted.history, extracted.horizon) == (3, 5)
+    np.testing.assert_array_equal(extracted.past, again.past)
+    np.testing.assert_array_equal(extracted.window(len(windows) - 1)[0], past.astype(np.float32))
+    batch = HistoryWindows.load(next((directory / 'estimated_histories').glob('*.npz'))).batch(np.array([0, 1]))
+    assert batch.past.shape[0] == 2 and batch.past.shape[2:] == (4, 2)
+
+
+def test_train_command_fine_tunes_on_estimated_histories(directory: Path, tmp_path: Path) -> None:
+    """``dynoslam train --histories estimated --init DIR``: the init card's configuration, estimated windows."""
+    import json
+
+    from dynoslam_predictor.estimated import HistoryWindows
+    from dynoslam_predictor.training import TrainingConfig, run_train, save, train
+
+    small = TrainingConfig(
+        horizon=5, max_steps=4, eval_every=2, batch_size=4, val_windows=20, noise_steps=2, noise_samples=4,
+        num_samples=4, calibration_windows=10,
+    )
+    predictor, card = train('gat', load_trajectories(directory, 'train'), load_trajectories(directory, 'train'), 0,
+                            small, progress=False)
+    save(predictor, card, tmp_path / 'init', 'gat')
+    args = argparse.Namespace(
+        model='gat', data=directory, seed=1, out=tmp_path / 'tuned', limit=None, val_fraction=0.5, test_windows=0,
+        max_minutes=1.0, max_steps=3, threads=1, no_progress=True, histories='estimated', init=tmp_path / 'init',
+        learning_rate=1e-4, workers=1,
+    )
+    tuned = run_train(args)
+    assert tuned['training']['horizon'] == 5 and tuned['training']['learning_rate'] == 1e-4
+    assert tuned['data']['histories'] == 'estimated' and tuned['data']['train_seeds'] == '1'
+    assert tuned['data']['initialised_from']['card'].endswith('init/gat.json')
+    assert tuned['log']['steps'] == 3
+    assert json.loads((tmp_path / 'tuned' / 'gat.json').read_text())['data'] == tuned['data']
+    cached = list((directory / 'estimated_histories').glob('*.npz'))
+    assert cached and all(len(HistoryWindows.load(path)) > 0 for path in cached)

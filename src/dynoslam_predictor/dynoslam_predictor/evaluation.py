@@ -38,8 +38,45 @@ class Batch:
         return torch.nan_to_num(future), known
 
 
-class Windows:
-    """Every (scene, step) with at least one agent whose last two positions are known, as training windows."""
+class WindowSource:
+    """Training/evaluation windows: past (A, H + 1, 2), future (A, T, 2) and robot (2, 2) per row, in batches."""
+
+    history: int
+    horizon: int
+    dt: float
+
+    def __len__(self) -> int:
+        raise NotImplementedError
+
+    def window(self, row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Past, future and robot positions of window ``row`` (NaN where unknown)."""
+        raise NotImplementedError
+
+    def batch(self, rows: np.ndarray) -> Batch:
+        """The windows ``rows``, agents padded to the largest window."""
+        cut = [self.window(row) for row in rows]
+        agents = max(len(window[0]) for window in cut)
+        past = np.full((len(cut), agents, self.history + 1, 2), np.nan)
+        future = np.full((len(cut), agents, self.horizon, 2), np.nan)
+        robot = np.full((len(cut), 2, 2), np.nan)
+        for number, (window_past, window_future, window_robot) in enumerate(cut):
+            past[number, : len(window_past)] = window_past
+            future[number, : len(window_future)] = window_future
+            robot[number] = window_robot
+        return Batch(past, future, robot, self.dt)
+
+    def batches(self, rows: np.ndarray, size: int) -> Iterator[Batch]:
+        """``rows`` in consecutive batches of ``size``."""
+        for start in range(0, len(rows), size):
+            yield self.batch(rows[start : start + size])
+
+    def spread(self, count: int) -> np.ndarray:
+        """``count`` rows evenly spread over all windows (a fixed validation subset)."""
+        return np.unique(np.linspace(0, len(self) - 1, min(count, len(self))).astype(int))
+
+
+class Windows(WindowSource):
+    """Every (scene, step) with at least one agent whose last two positions are known, cut from true tracks."""
 
     def __init__(self, scenes: Sequence[Trajectories], history: int, horizon: int) -> None:
         if not scenes:
@@ -56,21 +93,9 @@ class Windows:
     def __len__(self) -> int:
         return len(self.index)
 
-    def batch(self, rows: np.ndarray) -> Batch:
-        """The windows ``self.index[rows]``."""
-        cut = [self._window(*self.index[row]) for row in rows]
-        agents = max(len(window[0]) for window in cut)
-        past = np.full((len(cut), agents, self.history + 1, 2), np.nan)
-        future = np.full((len(cut), agents, self.horizon, 2), np.nan)
-        robot = np.full((len(cut), 2, 2), np.nan)
-        for number, (window_past, window_future, window_robot) in enumerate(cut):
-            past[number, : len(window_past)] = window_past
-            future[number, : len(window_future)] = window_future
-            robot[number] = window_robot
-        return Batch(past, future, robot, self.dt)
-
-    def _window(self, scene_number: int, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Past (A, H + 1, 2) and future (A, T, 2) of the agents present at ``step`` and ``step - 1``; robot (2, 2)."""
+    def window(self, row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Past and future of the agents present at the step and the one before; robot (2, 2)."""
+        scene_number, step = self.index[row]
         scene = self.scenes[scene_number]
         positions = scene.positions
         chosen = np.isfinite(positions[step - 1 : step + 1]).all(axis=(0, 2))
@@ -80,14 +105,14 @@ class Windows:
         robot = np.full((2, 2), np.nan) if scene.robot is None else _rows(scene.robot, step - 1, step + 1)
         return past.transpose(1, 0, 2), future.transpose(1, 0, 2), robot
 
-    def batches(self, rows: np.ndarray, size: int) -> Iterator[Batch]:
-        """``rows`` in consecutive batches of ``size``."""
-        for start in range(0, len(rows), size):
-            yield self.batch(rows[start : start + size])
 
-    def spread(self, count: int) -> np.ndarray:
-        """``count`` rows evenly spread over all windows (a fixed validation subset)."""
-        return np.unique(np.linspace(0, len(self) - 1, min(count, len(self))).astype(int))
+def as_windows(data: Sequence[Trajectories] | WindowSource, history: int, horizon: int) -> WindowSource:
+    """``data`` itself if it is a window source of that history and horizon, else the windows of its scenes."""
+    if not isinstance(data, WindowSource):
+        return Windows(data, history, horizon)
+    if (data.history, data.horizon) != (history, horizon):
+        raise ValueError(f'windows of history {data.history}, horizon {data.horizon}; need {history}, {horizon}')
+    return data
 
 
 def _rows(array: np.ndarray, start: int, stop: int) -> np.ndarray:
@@ -170,7 +195,7 @@ def monte_carlo(
 @torch.inference_mode()
 def evaluate(
     net: MotionNet | None,
-    windows: Windows,
+    windows: WindowSource,
     rows: np.ndarray,
     times: Sequence[float],
     samples: int = 0,

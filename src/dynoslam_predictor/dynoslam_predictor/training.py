@@ -19,14 +19,21 @@ import subprocess
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from dynoslam_predictor.evaluation import COVERAGE_TARGETS, Batch, Windows, evaluate, metric_steps
+from dynoslam_predictor.evaluation import (
+    COVERAGE_TARGETS,
+    Batch,
+    WindowSource,
+    as_windows,
+    evaluate,
+    metric_steps,
+)
 from dynoslam_predictor.features import FeatureConfig
 from dynoslam_predictor.interface import Trajectories
 from dynoslam_predictor.models import WEIGHTS_DIR, LearnedPredictor, predictor_from_state
@@ -36,6 +43,7 @@ CARD_FORMAT = 1
 MODELS = ('mlp', 'gat')
 CALIBRATION_EXPONENTS = (-2.0, -1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5, 2.0)  # noise scales 2^e tried first
 COVARIANCE_JITTER = 1e-4  # [m^2] added to sample covariances in the NLL
+TrainingData = Sequence[Trajectories] | WindowSource  # true tracks, or ready windows (estimated histories)
 
 
 @dataclass(frozen=True)
@@ -106,19 +114,22 @@ class Trainer:
     def __init__(
         self,
         model: str,
-        train: Sequence[Trajectories],
-        val: Sequence[Trajectories],
+        train: TrainingData,
+        val: TrainingData,
         seed: int,
         config: TrainingConfig,
         progress: bool,
+        initial_state: dict[str, torch.Tensor] | None = None,
     ) -> None:
         torch.manual_seed(seed)
         self.model, self.config, self.seed = model, config, seed
         self.rng = np.random.default_rng(seed)
         self.generator = torch.Generator().manual_seed(seed)
         self.net = MotionNet(config.network(model))
-        self.train = Windows(train, config.history, config.train_horizon or config.horizon)
-        self.val = Windows(val, config.history, config.horizon)
+        if initial_state is not None:
+            self.net.load_state_dict(initial_state)
+        self.train = as_windows(train, config.history, config.train_horizon or config.horizon)
+        self.val = as_windows(val, config.history, config.horizon)
         self.val_rows = self.val.spread(config.val_windows)
         self.progress = progress
 
@@ -232,20 +243,21 @@ def git_commit() -> str | None:
 
 def train(
     model: str,
-    train: list[Trajectories],
-    val: list[Trajectories],
+    train: TrainingData,
+    val: TrainingData,
     seed: int,
     config: TrainingConfig | None = None,
     progress: bool = True,
+    initial_state: dict[str, torch.Tensor] | None = None,
 ) -> tuple[LearnedPredictor, dict]:
-    """Train ``model`` ('mlp' or 'gat'); the deterministic predictor and its model card.
+    """Train ``model`` ('mlp' or 'gat'), from scratch or fine-tuned from ``initial_state``; predictor and card.
 
     The card holds everything to rebuild it (``predictor_from_state``); its stochastic variant samples with the
     calibrated ``noise_scale``.
     """
     config = config or TrainingConfig()
     start = time.monotonic()
-    trainer = Trainer(model, train, val, seed, config, progress)
+    trainer = Trainer(model, train, val, seed, config, progress, initial_state)
     log = trainer.fit_mean()
     if config.noise_steps:
         log |= trainer.fit_noise()
@@ -260,7 +272,7 @@ def train(
         'seed': seed,
         'commit': git_commit(),
         'training': asdict(config),
-        'data': {'train_scenes': len(train), 'val_scenes': len(val), 'val_windows': len(trainer.val_rows)},
+        'data': {'train_windows': len(trainer.train), 'val_windows': len(trainer.val_rows)},
         'parameters': sum(parameter.numel() for parameter in trainer.net.parameters()),
         'log': log,
         'metrics': {
@@ -279,14 +291,20 @@ def save(predictor: LearnedPredictor, card: dict, directory: Path, stem: str) ->
     (directory / f'{stem}.json').write_text(json.dumps(card, indent=1) + '\n')
 
 
-def test_metrics(predictor: LearnedPredictor, card: dict, scenes: list[Trajectories], count: int) -> dict:
-    """Deterministic and Monte-Carlo metrics of a trained predictor on held-out scenes (same rules as validation)."""
-    config = TrainingConfig(**{**card['training'], 'metric_times': tuple(card['training']['metric_times'])})
-    windows = Windows(scenes, config.history, config.horizon)
+def card_config(card: dict) -> TrainingConfig:
+    """The training configuration stored in a model card."""
+    stored = card['training']
+    tuples = {key: tuple(stored[key]) for key in ('metric_times', 'calibration_levels') if key in stored}
+    return TrainingConfig(**{**stored, **tuples})
+
+
+def test_metrics(predictor: LearnedPredictor, card: dict, data: TrainingData, count: int) -> dict:
+    """Deterministic and Monte-Carlo metrics of a trained predictor on held-out data (same rules as validation)."""
+    config = card_config(card)
+    windows = as_windows(data, config.history, config.horizon)
     rows = windows.spread(count)
     net, times = predictor.net, config.metric_times
     return {
-        'scenes': len(scenes),
         'windows': len(rows),
         'deterministic': evaluate(net, windows, rows, times),
         'stochastic': evaluate(net, windows, rows, times, config.num_samples, card['noise_scale'], card['seed']),
@@ -307,6 +325,15 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--test-windows', type=int, default=3000, help='test-split windows evaluated (0: none)')
     parser.add_argument('--max-minutes', type=float, default=TrainingConfig.max_minutes)
     parser.add_argument('--max-steps', type=int, default=TrainingConfig.max_steps)
+    parser.add_argument(
+        '--histories',
+        choices=('true', 'estimated'),
+        default='true',
+        help="train on true tracks, or on the backend's own estimates as the SLAM forecaster sees them",
+    )
+    parser.add_argument('--init', type=Path, help='fine-tune from the weights <INIT>/<model>.pt (and its card)')
+    parser.add_argument('--learning-rate', type=float, help='default: the configuration\'s (or the init card\'s)')
+    parser.add_argument('--workers', type=int, default=1, help='processes estimating histories (default 1)')
     parser.add_argument('--threads', type=int, default=1, help='torch threads (default 1)')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
 
@@ -330,24 +357,52 @@ def seed_ranges(seeds: list[int]) -> str:
     return ', '.join(ranges)
 
 
+def _training_data(args: argparse.Namespace, split: str, seeds: list[int], config: TrainingConfig) -> TrainingData:
+    """The episodes ``seeds`` of ``split``: true tracks, or windows of the backend's estimates (``--histories``)."""
+    from dynoslam_predictor.dataset import load_trajectories
+    from dynoslam_predictor.estimated import ExtractionConfig, extract
+
+    if args.histories == 'estimated':
+        return extract(args.data, seeds, ExtractionConfig(config.history, config.horizon), args.workers)
+    scenes = load_trajectories(args.data, split)
+    return [scenes[index] for index in np.searchsorted(generated_seeds(args.data, split), seeds)]
+
+
 def run_train(args: argparse.Namespace) -> dict:
     """``dynoslam train``: train on ``--data``'s train split, evaluate on its test split, save; the card."""
-    from dynoslam_predictor.dataset import load_trajectories
-
     torch.set_num_threads(args.threads)
     seeds = generated_seeds(args.data, 'train', args.limit)
-    scenes = load_trajectories(args.data, 'train', args.limit)
-    split = len(scenes) - max(1, round(args.val_fraction * len(scenes)))
-    config = TrainingConfig(max_minutes=args.max_minutes, max_steps=args.max_steps)
-    predictor, card = train(args.model, scenes[:split], scenes[split:], args.seed, config, not args.no_progress)
+    split = len(seeds) - max(1, round(args.val_fraction * len(seeds)))
+    config, initial_state, origin = TrainingConfig(), None, {}
+    if args.init:
+        initial_card = json.loads((args.init / f'{args.model}.json').read_text())
+        initial_state = torch.load(args.init / f'{args.model}.pt', weights_only=True)
+        config = card_config(initial_card)
+        origin = {'initialised_from': {'card': str(args.init / f'{args.model}.json'), **initial_card['data']}}
+    config = replace(
+        config,
+        max_minutes=args.max_minutes,
+        max_steps=args.max_steps,
+        learning_rate=args.learning_rate or config.learning_rate,
+    )
+    train_data = _training_data(args, 'train', seeds[:split], config)
+    val_data = _training_data(args, 'train', seeds[split:], config)
+    predictor, card = train(args.model, train_data, val_data, args.seed, config, not args.no_progress, initial_state)
     card['data'] |= {
         'directory': str(args.data),
+        'histories': args.histories,
         'train_seeds': seed_ranges(seeds[:split]),
         'val_seeds': seed_ranges(seeds[split:]),
+        **origin,
     }
     if args.test_windows:
-        test = load_trajectories(args.data, 'test')
-        card['data']['test_seeds'] = seed_ranges(generated_seeds(args.data, 'test'))
-        card['metrics']['test'] = test_metrics(predictor, card, test, args.test_windows)
+        from dynoslam_predictor.dataset import load_trajectories
+
+        test_seeds = generated_seeds(args.data, 'test')
+        card['data']['test_seeds'] = seed_ranges(test_seeds)
+        card['metrics']['test'] = test_metrics(predictor, card, load_trajectories(args.data, 'test'), args.test_windows)
+        if args.histories == 'estimated':
+            test_data = _training_data(args, 'test', test_seeds, config)
+            card['metrics']['test_estimated'] = test_metrics(predictor, card, test_data, args.test_windows)
     save(predictor, card, args.out, args.model)
     return card
