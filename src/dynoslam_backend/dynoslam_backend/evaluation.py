@@ -160,6 +160,8 @@ class _Pairs:
 
 
 def _forecast_metrics(predicted: list[np.ndarray], covariances: list[np.ndarray], true: list[np.ndarray]):
+    """RMSE/ADE/FDE at HORIZONS and, for positive-definite covariances, calibration and the squared Mahalanobis
+    distances of the truths (``squared_mahalanobis_<h>``, for calibration curves)."""
     if not predicted:
         return {}
     predicted_arr, true_arr, cov_arr = np.array(predicted), np.array(true), np.array(covariances)
@@ -168,10 +170,10 @@ def _forecast_metrics(predicted: list[np.ndarray], covariances: list[np.ndarray]
         known = np.isfinite(true_arr[:, horizon - 1]).all(axis=1)
         definite = len(cov_arr) and (np.linalg.eigvalsh(cov_arr[:, horizon - 1]) > 0.0).all()
         if known.any() and definite:  # a deterministic forecast (zero covariance) has no calibration
-            calibration = metrics.coverage_and_nll(
-                predicted_arr[known, horizon - 1], cov_arr[known, horizon - 1], true_arr[known, horizon - 1]
-            )
+            means, covs, truths = (a[known, horizon - 1] for a in (predicted_arr, cov_arr, true_arr))
+            calibration = metrics.coverage_and_nll(means, covs, truths)
             result.update({f'{name}_{horizon}': value for name, value in calibration.items()})
+            result[f'squared_mahalanobis_{horizon}'] = metrics.nees(truths - means, covs)
     return result
 
 

@@ -93,11 +93,15 @@ def _history_arrays(
 
 
 def run_episode(
-    seed: int, config: ClosedLoopConfig, make_forecaster: Callable[[], Forecaster] | None = None
+    seed: int,
+    config: ClosedLoopConfig,
+    make_forecaster: Callable[[], Forecaster] | None = None,
+    keep_trajectory: bool = False,
 ) -> dict[str, object]:
     """One seeded episode in closed loop; outcome, distances and planner timing.
 
     With ``predictor == 'learned'``, ``make_forecaster()`` gives the forecaster of the perceived histories.
+    ``keep_trajectory`` adds the true robot path (S, 2), pedestrian positions (S, A, 2) and goal (for figures).
     """
     if (config.predictor == 'learned') != (make_forecaster is not None):
         raise ValueError("a forecaster goes with predictor 'learned' and only with it")
@@ -112,10 +116,12 @@ def run_episode(
     observation, odometry = sim.observe(), None
     command = (0.0, 0.0)
     distances, solve_times, fallbacks, path = [], [], 0, [np.array(scenario.robot_start[:2])]
+    crowd = []
     believed_at_goal = False  # the perceived pose was within the goal radius (SLAM drift shows here)
     while True:
         truth = observation.ground_truth
         distances.append(_closest(truth))
+        crowd.append(np.array(truth.positions))
         if sim.status is not Status.RUNNING:
             break
         if slam is None:
@@ -149,6 +155,7 @@ def run_episode(
         path.append(np.array(observation.ground_truth.robot_pose[:2]))
     minimum = float(np.min(distances)) if distances else float('inf')
     success = sim.status is Status.GOAL_REACHED
+    trajectory = {'robot': np.array(path), 'pedestrians': np.array(crowd), 'goal': np.array(scenario.robot_goal)}
     return {
         'seed': seed,
         'pedestrians': scenario.num_pedestrians,
@@ -162,6 +169,7 @@ def run_episode(
         'fallbacks': float(fallbacks),
         'status': sim.status.value,
         'solve_times_s': solve_times,
+        **({'trajectory': trajectory} if keep_trajectory else {}),
     }
 
 

@@ -56,8 +56,13 @@ def make_learned_forecaster(model: str, num_samples: int = 32, threads: int = 1)
     return LearnedForecaster(make_predictor(model), num_samples=num_samples)
 
 
-def make_planner_forecaster(model: str, num_samples: int = 32, dt: float = 0.1, threads: int = 1):
-    """The shipped ``model`` as the closed loop's forecaster: perceived histories -> one obstacle each."""
+def make_planner_forecaster(
+    model: str, num_samples: int = 32, dt: float = 0.1, threads: int = 1, mean_only: bool = False
+):
+    """The shipped ``model`` as the closed loop's forecaster: perceived histories -> one obstacle each.
+
+    ``mean_only`` drops the covariances (the planner then keeps only the radii clear of the means).
+    """
     import torch
 
     from dynoslam_planner.mpc import Obstacle
@@ -68,6 +73,6 @@ def make_planner_forecaster(model: str, num_samples: int = 32, dt: float = 0.1, 
 
     def forecast(ids: list[int], histories, robot, horizon: int) -> list[Obstacle]:
         _, forecasts, _ = service.forecast(ids, History(histories, dt, robot), horizon)
-        return [Obstacle(f.means, f.covariances) for f in forecasts]
+        return [Obstacle(f.means, 0.0 * f.covariances if mean_only else f.covariances) for f in forecasts]
 
     return forecast

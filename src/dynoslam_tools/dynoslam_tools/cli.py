@@ -9,13 +9,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
 
+from dynoslam_tools.experiments import LEARNED_MODELS, machine
 from dynoslam_tools.launcher import timestamp
 
 DEFAULT_BAG_DIR = Path('bags')
@@ -29,6 +28,8 @@ PACKAGE_COMMANDS: dict[str, tuple[str, str, str, str]] = {
                'leave-one-scene-out forecasting on ETH/UCY'),
     'train': ('dynoslam_predictor.training', 'add_train_arguments', 'run_train',
               'train the MLP or GAT predictor on a generated dataset (CPU)'),
+    'report': ('dynoslam_tools.report', 'add_report_arguments', 'run_report_command',
+               'regenerate docs/RESULTS.md, docs/figures/*.png and README\'s results block (about 45 min)'),
     'bench predictor': ('dynoslam_predictor.bench', 'add_bench_arguments', 'run_bench',
                         'forecast latency of every model (stochastic GAT: samples x pedestrians x steps)'),
 }
@@ -173,23 +174,11 @@ def cmd_bench_sim(args: argparse.Namespace) -> int:
     from dynoslam_sim.bench import benchmark
 
     result = {f'steps_per_s_{n}_pedestrians': round(benchmark(n, args.steps, args.seed)) for n in args.pedestrians}
-    report = {'benchmark': 'sim', 'steps': args.steps, 'seed': args.seed, **result, **_machine()}
+    report = {'benchmark': 'sim', 'steps': args.steps, 'seed': args.seed, **result, **machine()}
     if args.write:
         _write_report(args.write, 'Simulator throughput (physics steps/s, sensing every tick)', report)
     _emit(report, args.json)
     return 0
-
-
-def _map_with_progress(function: Callable[[int], dict[str, Any]], seeds: list[int], workers: int, label: str):
-    """``function`` over the seeds, in order, on ``workers`` processes, with a progress bar on stderr."""
-    from tqdm import tqdm
-
-    if workers <= 1:
-        return [function(seed) for seed in tqdm(seeds, desc=label, unit='episode')]
-    import multiprocessing
-
-    with multiprocessing.get_context('spawn').Pool(workers) as pool:
-        return list(tqdm(pool.imap(function, seeds), total=len(seeds), desc=label, unit='episode'))
 
 
 def _summary_rows(summary: dict[str, Any]) -> list[str]:
@@ -208,53 +197,23 @@ def _summary_rows(summary: dict[str, Any]) -> list[str]:
     return rows
 
 
-LEARNED_MODELS = ('mlp', 'gat', 'gat_stochastic')
-
-
 def cmd_evaluate(args: argparse.Namespace) -> int:
     """Backend accuracy, consistency, forecasts and timing over seeded episodes, in-process."""
-    from functools import partial
+    from dynoslam_tools.experiments import BackendExperiment, run_backend
 
-    from dynoslam_backend.evaluation import EvaluationConfig, evaluate_episode, summarize
-    from dynoslam_backend.graph import BackendConfig, MotionPrior
-    from dynoslam_sim.sensors import SensorConfig
-
-    learned = args.prior in LEARNED_MODELS
-    protocols = ('windowed', 'online') if args.protocol == 'both' else (args.protocol,)
-    if learned and 'windowed' in protocols:
-        print('[dynoslam evaluate] learned priors: online protocol only (the windowed solver has no predictor)')
-        protocols = ('online',)
-    sensors = SensorConfig(field_of_view=args.field_of_view, miss_probability=args.miss_probability)
-    prior = MotionPrior.LEARNED if learned else MotionPrior(args.prior)
-    config = EvaluationConfig(
-        backend=BackendConfig(motion_prior=prior, window_steps=args.window, huber_k=args.huber),
-        sensors=sensors,
-        num_pedestrians=args.pedestrians,
-        protocols=protocols,
+    experiment = BackendExperiment(
+        prior=args.prior, episodes=args.episodes, seed=args.seed, data=args.data, protocol=args.protocol,
+        window=args.window, huber=args.huber, pedestrians=args.pedestrians, field_of_view=args.field_of_view,
+        miss_probability=args.miss_probability, workers=args.workers,
     )
-    seeds = list(range(args.seed, args.seed + args.episodes))
-    load_recording, make_forecaster = None, None
-    if args.data:
-        from dynoslam_predictor.dataset import load_recording, split_seeds
-
-        seeds = split_seeds(args.data, 'test')[: args.episodes]
-        load_recording = partial(load_recording, args.data, sensors=sensors)
-    if learned:
-        from dynoslam_predictor.slam_priors import make_learned_forecaster
-
-        make_forecaster = partial(make_learned_forecaster, args.prior)
-    episode = partial(evaluate_episode, config=config, make_forecaster=make_forecaster, load_recording=load_recording)
-    results = _map_with_progress(episode, seeds, args.workers, 'evaluate')
-    source = f'dataset {args.data} (test split)' if args.data else 'simulated (go-to-goal robot)'
-    summary = {'prior': args.prior, 'protocols': list(protocols), 'episodes_from': source,
-               'seeds': [seeds[0], seeds[-1]], 'field_of_view': args.field_of_view,
-               'miss_probability': args.miss_probability,
-               **summarize(results, config.backend), **_machine()}
+    if args.prior in LEARNED_MODELS and args.protocol != 'online':
+        print('[dynoslam evaluate] learned priors: online protocol only (the windowed solver has no predictor)')
+    _, summary = run_backend(experiment)
     table = '| metric | mean | 95 % interval |\n|---|---|---|\n' + '\n'.join(_summary_rows(summary))
     print(table, file=sys.stderr if args.json else sys.stdout)
     if args.write:
         settings = {k: v for k, v in summary.items() if not isinstance(v, dict | list) or k in ('seeds', 'protocols')}
-        _write_report(args.write, f'Backend evaluation: prior {args.prior}, {len(seeds)} episodes', settings, table)
+        _write_report(args.write, f'Backend evaluation: prior {args.prior}, {args.episodes} episodes', settings, table)
     if args.json:
         _emit(summary, True)
     return 0
@@ -271,7 +230,7 @@ def cmd_bench_backend(args: argparse.Namespace) -> int:
     report['long_run'] = {'pedestrians': 15, 'steps': args.long_steps, **run(15, args.long_steps, args.seed, config)}
     for count in args.pedestrians:
         report[f'{count}_pedestrians'] = run(count, args.steps, args.seed, config)
-    report.update(_machine())
+    report.update(machine())
     if args.write:
         _write_report(args.write, 'Backend update latency and memory', report)
     _emit(report, args.json)
@@ -280,30 +239,19 @@ def cmd_bench_backend(args: argparse.Namespace) -> int:
 
 def cmd_closed_loop(args: argparse.Namespace) -> int:
     """Simulator, perception, forecasts and MPC in closed loop over seeded episodes, in-process."""
-    from functools import partial
+    from dynoslam_tools.experiments import ClosedLoopExperiment, run_closed_loop
 
-    from dynoslam_planner.closed_loop import ClosedLoopConfig, run_episode, summarize
-    from dynoslam_planner.mpc import PlannerConfig
-
-    planner = PlannerConfig() if args.confidence is None else PlannerConfig(confidence=args.confidence)
-    learned = args.predictor in LEARNED_MODELS
-    predictor = 'learned' if learned else args.predictor
-    config = ClosedLoopConfig(perception=args.perception, predictor=predictor, planner=planner)
-    make_forecaster = None
-    if learned:
-        from dynoslam_predictor.slam_priors import make_planner_forecaster
-
-        make_forecaster = partial(make_planner_forecaster, args.predictor)
-    seeds = list(range(args.seed, args.seed + args.episodes))
-    episode = partial(run_episode, config=config, make_forecaster=make_forecaster)
-    results = _map_with_progress(episode, seeds, args.workers, 'closed-loop')
-    summary = {'perception': args.perception, 'predictor': args.predictor, 'confidence': planner.confidence,
-               'seeds': [seeds[0], seeds[-1]], **summarize(results), **_machine()}
+    experiment = ClosedLoopExperiment(
+        perception=args.perception, predictor=args.predictor, episodes=args.episodes, seed=args.seed,
+        confidence=args.confidence, mean_only=args.mean_only, workers=args.workers,
+    )
+    _, summary = run_closed_loop(experiment)
     table = '| metric | mean | 95 % interval |\n|---|---|---|\n' + '\n'.join(_summary_rows(summary))
     print(table, file=sys.stderr if args.json else sys.stdout)
     if args.write:
         settings = {k: v for k, v in summary.items() if not isinstance(v, dict)}
-        _write_report(args.write, f'Closed loop: {args.perception} perception, {args.predictor} forecasts, '
+        forecasts = f'{args.predictor} forecasts' + (' (means only)' if args.mean_only else '')
+        _write_report(args.write, f'Closed loop: {args.perception} perception, {forecasts}, '
                       f'{args.episodes} episodes', settings, table)
     if args.json:
         _emit(summary, True)
@@ -318,7 +266,7 @@ def cmd_bench_planner(args: argparse.Namespace) -> int:
     report: dict[str, Any] = {'benchmark': 'planner', 'seed': args.seed, 'solves': args.solves}
     for count in args.pedestrians:
         report[f'{count}_pedestrians'] = run(count, args.solves, args.seed, PlannerConfig())
-    report.update(_machine())
+    report.update(machine())
     if args.write:
         _write_report(args.write, 'MPC solve latency', report)
     _emit(report, args.json)
@@ -336,20 +284,6 @@ def _write_report(path: Path, title: str, report: dict[str, Any], table: str = '
     )
 
 
-def _machine() -> dict[str, Any]:
-    return {
-        'machine': platform.machine(),
-        'processor': _cpu_model(),
-        'cpus': os.cpu_count(),
-        'python': platform.python_version(),
-    }
-
-
-def _cpu_model() -> str:
-    with open('/proc/cpuinfo') as cpuinfo:
-        return next((line.split(':', 1)[1].strip() for line in cpuinfo if line.startswith('model name')), 'unknown')
-
-
 def _report_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--write', type=Path, metavar='FILE.md', help='also write the result as a Markdown page')
     parser.add_argument('--json', action='store_true')
@@ -365,7 +299,7 @@ def _run_package_command(args: argparse.Namespace) -> int:
     module, _, run, title = PACKAGE_COMMANDS[_command_name(args)]
     result = getattr(importlib.import_module(module), run)(args)
     if getattr(args, 'write', None):
-        _write_report(args.write, title[0].upper() + title[1:], {**result, **_machine()})
+        _write_report(args.write, title[0].upper() + title[1:], {**result, **machine()})
     _emit(result, getattr(args, 'json', False))
     return 0
 
@@ -460,6 +394,8 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
                         help='forecasts: none, the backend CVM, or a shipped model on the perceived histories')
     closed.add_argument('--confidence', type=float,
                         help="probability mass of each forecast kept clear (default: the planner's, 1 sigma)")
+    closed.add_argument('--mean-only', action='store_true',
+                        help='learned predictors: plan around the forecast means only (zero covariance)')
     _report_options(closed)
 
     evaluate = command('evaluate', cmd_evaluate, 'evaluate the backend on seeded simulated episodes')

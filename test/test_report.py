@@ -1,0 +1,72 @@
+"""``dynoslam report`` on one generated test episode: every table, the figures, results.json, README's block."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from dynoslam_predictor.dataset import generate
+from dynoslam_tools.report import METHODS, PAPER_TABLE_I, README_BEGIN, README_END, ReportSettings, run_report
+
+torch.set_num_threads(1)
+TEST_SEED = 111  # the test split of a 12-episode dataset starting at 100 is seed 111 alone
+
+
+@pytest.fixture(scope='module')
+def report(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    root = tmp_path_factory.mktemp('report')
+    generate(root / 'data', 12, 100, workers=1, progress=False, seeds=[TEST_SEED])
+    readme = root / 'README.md'
+    readme.write_text(f'# Project\n\n{README_BEGIN}\nold numbers\n{README_END}\n\nmore text\n')
+    settings = ReportSettings(
+        data=root / 'data',
+        out=root / 'docs',
+        readme=readme,
+        episodes=1,
+        closed_loop_episodes=1,
+        workers=1,
+        sections=('table1', 'closed_loop', 'figures'),
+    )
+    return root, run_report(settings)
+
+
+def test_page_has_every_method_beside_the_paper(report: tuple[Path, dict]) -> None:
+    root, results = report
+    page = (root / 'docs' / 'RESULTS.md').read_text()
+    assert page.startswith('# Results') and 'do not edit by hand' in page
+    for method in METHODS:
+        assert results['table1'][method]['summary']['episodes'] == 1
+    assert '| no kinematic factor — paper | 0.388 | 0.485 |' in page
+    assert f'{PAPER_TABLE_I["cvm"][5]:.3f}' in page
+    windowed = results['table1']['cvm']['summary']['windowed_robot_rmse']['mean']
+    assert f'| CVM | {windowed:.3f} [' in page
+    assert '## 3. Forecast calibration' in page and '| stochastic GAT | full | 2 s |' in page
+    assert '## 4. Closed loop, 1 episodes (ground truth perception)' in page
+    assert '| stochastic GAT, means only |' in page
+    assert 'Windowed protocol with learned priors: not run' in page
+
+
+def test_results_json_and_wall_time(report: tuple[Path, dict]) -> None:
+    root, results = report
+    stored = json.loads((root / 'docs' / 'results.json').read_text())
+    assert stored['settings']['episodes'] == '1' and stored['machine']['cpus'] >= 1
+    assert set(stored['closed_loop']) == {'none', 'cvm', 'gat', 'gat_stochastic_mean_only', 'gat_stochastic'}
+    distances = stored['table1']['gat_stochastic']['squared_mahalanobis']['20']
+    assert len(distances) > 10 and min(distances) >= 0.0
+    assert stored['table1']['gat']['squared_mahalanobis']['20'] == []  # deterministic: no covariance
+    assert results['wall_time_s']['total'] >= sum(v for k, v in results['wall_time_s'].items() if k != 'total') - 1
+
+
+def test_figures_and_readme_block(report: tuple[Path, dict]) -> None:
+    root, _ = report
+    figures = root / 'docs' / 'figures'
+    for name in ('closed_loop.png', 'calibration.png'):
+        assert (figures / name).read_bytes()[:4] == b'\x89PNG'
+        assert f'](figures/{name})' in (root / 'docs' / 'RESULTS.md').read_text()
+    readme = (root / 'README.md').read_text()
+    assert 'old numbers' not in readme and readme.endswith('more text\n')
+    block = readme.split(README_BEGIN)[1].split(README_END)[0]
+    assert 'Windowed robot RMSE' in block and 'Closed loop (1 episodes)' in block
