@@ -416,6 +416,50 @@ def _closed_loop_table(runs: dict[str, Any]) -> str:
     return _table(header, rows)
 
 
+def model_cards() -> dict[str, dict[str, Any]]:
+    """The shipped models' cards (training data, seeds, test metrics)."""
+    from dynoslam_predictor.models import WEIGHTS_DIR
+
+    return {stem: json.loads((WEIGHTS_DIR / f'{stem}.json').read_text()) for stem in ('mlp', 'gat')}
+
+
+def _card_table(cards: dict[str, dict[str, Any]], split: str) -> str:
+    """Offline forecasts of the shipped models on the test split (``split``: 'test' true histories, or
+    'test_estimated' the backend's estimates), as their cards record them; ratios to CVM in brackets."""
+    header = ['model', 'RMSE 1 s', 'RMSE 2 s', 'ADE / FDE', '1σ cov. 1 s / 2 s', '2σ cov. 1 s / 2 s']
+    rows = []
+    for number, (stem, card) in enumerate(cards.items()):
+        test = card['metrics'].get(split)
+        if test is None:
+            continue
+        if number == 0:
+            cvm = test['deterministic']
+            rows.append(['CVM', f'{cvm["cvm_rmse_1.0s"]:.3f}', f'{cvm["cvm_rmse_2.0s"]:.3f}',
+                         f'{cvm["cvm_ade"]:.3f} / {cvm["cvm_fde"]:.3f}', '–', '–'])
+        name = stem.upper()
+        for kind, label in (('deterministic', name), ('stochastic', f'{name} stochastic (mean)')):
+            m = test[kind]
+            rmse = [f'{m[f"rmse_{t}"]:.3f} ({m[f"ratio_{t}"]:.2f})' for t in ('1.0s', '2.0s')]
+            coverage = ['–', '–']
+            if kind == 'stochastic':
+                coverage = [' / '.join(f'{100 * m[f"coverage_{k}_{t}"]:.1f} %' for t in ('1.0s', '2.0s'))
+                            for k in ('1sigma', '2sigma')]
+            rows.append([label, *rmse, f'{m["ade"]:.3f} / {m["fde"]:.3f}', *coverage])
+    return _table(header, rows)
+
+
+def _card_sources(cards: dict[str, dict[str, Any]]) -> list[str]:
+    lines = []
+    for stem, card in cards.items():
+        data = card['data']
+        histories = 'the backend\'s estimates' if data.get('histories') == 'estimated' else 'true tracks'
+        origin = data.get('initialised_from')
+        tuned = f', fine-tuned from weights trained on seeds {origin["train_seeds"]}' if origin else ''
+        lines.append(f'- `{stem}`: trained on {histories} of seeds {data.get("train_seeds")}{tuned}, '
+                     f'{card["training_time_s"] / 60:.0f} min, seed {card["seed"]}, commit {card.get("commit")}.')
+    return lines
+
+
 def _ethucy_table(runs: dict[str, Any]) -> str:
     header = ['model', 'ETH', 'HOTEL', 'UNIV', 'ZARA1', 'ZARA2', 'average ADE / FDE', 'best of 20', '1σ / 2σ (final)']
     rows = []
@@ -620,6 +664,12 @@ def render(results: dict[str, Any], figures: list[tuple[str, str]]) -> str:
             _calibration_table(results),
             '',
         ]
+    cards = model_cards()
+    parts += ['## 3b. Offline forecasts of the shipped models on the test split (their model cards)', '',
+              *_card_sources(cards), '', '### From true histories', '', _card_table(cards, 'test'), '']
+    if any('test_estimated' in card['metrics'] for card in cards.values()):
+        parts += ['### From the backend\'s estimates (windows cut as the online forecaster sees them)', '',
+                  _card_table(cards, 'test_estimated'), '']
     if 'closed_loop' in results:
         perception = settings['closed_loop_perception'].replace('_', ' ')
         parts += [
