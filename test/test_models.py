@@ -103,7 +103,9 @@ def test_covariances_are_symmetric_psd_and_seeded() -> None:
     forecast = stochastic.predict(history, 20, 32, seed=3)
     np.testing.assert_allclose(forecast.covariances, forecast.covariances.swapaxes(-1, -2))
     assert np.linalg.eigvalsh(forecast.covariances).min() > -1e-12
-    np.testing.assert_allclose(forecast.means, forecast.samples.mean(axis=0))
+    np.testing.assert_allclose(forecast.means, stochastic.predict(history, 20, 0).means, atol=1e-5)  # noise-free
+    offsets = forecast.samples - forecast.means
+    np.testing.assert_allclose(forecast.covariances[..., 0, 1], (offsets[..., 0] * offsets[..., 1]).mean(axis=0))
     np.testing.assert_array_equal(stochastic.predict(history, 20, 32, seed=3).samples, forecast.samples)
     assert not np.array_equal(stochastic.predict(history, 20, 32, seed=4).samples, forecast.samples)
     variance = forecast.covariances[..., 0, 0] + forecast.covariances[..., 1, 1]

@@ -10,8 +10,8 @@ import torch
 
 from dynoslam_predictor.features import SceneState, state_from_positions
 from dynoslam_predictor.interface import Trajectories
-from dynoslam_predictor.models import last_velocities
-from dynoslam_predictor.network import MotionNet, rollout
+from dynoslam_predictor.models import forecast_from_samples, last_velocities
+from dynoslam_predictor.network import MotionNet, noise_with_silent_first, rollout
 
 COVERAGE_LEVELS = {'1sigma': 1.0, '2sigma': 4.0}  # squared Mahalanobis radius of each ellipse
 COVERAGE_TARGETS = {'1sigma': 1.0 - np.exp(-0.5), '2sigma': 1.0 - np.exp(-2.0)}  # 2-D Gaussian: 39.3 %, 86.5 %
@@ -180,16 +180,18 @@ class Accumulator:
 def monte_carlo(
     net: MotionNet, batch: Batch, samples: int, noise_scale: float, generator: torch.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Sample means (B, A, T, 2) and covariances (B, A, T, 2, 2) of ``samples`` rollouts per window."""
-    state = batch.state().repeated(samples)
-    horizon = batch.future.shape[2]
-    noise = torch.randn((horizon, *state.present.shape, 2), generator=generator)
-    positions = rollout(net, state, horizon, batch.dt, noise, noise_scale).double().numpy()
-    positions = positions.reshape(len(batch.past), samples, *positions.shape[1:])
-    means = positions.mean(axis=1)
-    centred = positions - means[:, None]
-    covariances = np.einsum('bnati,bnatj->batij', centred, centred) / max(samples - 1, 1)
-    return means, covariances
+    """Means (B, A, T, 2) and covariances (B, A, T, 2, 2) of the Monte-Carlo forecast with ``samples`` rollouts
+    per window (the predictors' definition: ``forecast_from_samples``)."""
+    windows, agents, horizon = batch.past.shape[0], batch.past.shape[1], batch.future.shape[2]
+    noise = noise_with_silent_first(horizon, windows, samples + 1, agents, generator)
+    positions = rollout(net, batch.state().repeated(samples + 1), horizon, batch.dt, noise, noise_scale)
+    positions = positions.double().numpy().reshape(windows, samples + 1, agents, horizon, 2).swapaxes(0, 1)
+    flat = positions.reshape(samples + 1, windows * agents, horizon, 2)
+    forecast = forecast_from_samples(flat[1:], flat[0])
+    return (
+        forecast.means.reshape(windows, agents, horizon, 2),
+        forecast.covariances.reshape(windows, agents, horizon, 2, 2),
+    )
 
 
 @torch.inference_mode()

@@ -10,7 +10,7 @@ import torch
 
 from dynoslam_predictor.features import state_from_positions
 from dynoslam_predictor.interface import Forecast, History, Predictor
-from dynoslam_predictor.network import MotionNet, NetConfig, rollout
+from dynoslam_predictor.network import MotionNet, NetConfig, noise_with_silent_first, rollout
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / 'weights'
 
@@ -85,17 +85,22 @@ class LearnedPredictor:
                 means = rollout(self.net, state, horizon, self.dt)[0].double().numpy()
                 return Forecast(means, np.zeros((*means.shape, 2)), None)
             generator = torch.Generator().manual_seed(seed)
-            noise = torch.randn((horizon, count, len(history.positions), 2), generator=generator)
-            samples = rollout(self.net, state.repeated(count), horizon, self.dt, noise, self.noise_scale)
-        return forecast_from_samples(samples.double().numpy())
+            noise = noise_with_silent_first(horizon, 1, count + 1, len(history.positions), generator)
+            rollouts = rollout(self.net, state.repeated(count + 1), horizon, self.dt, noise, self.noise_scale)
+        rollouts = rollouts.double().numpy()
+        return forecast_from_samples(rollouts[1:], rollouts[0])
 
 
-def forecast_from_samples(samples: np.ndarray) -> Forecast:
-    """Per-step mean and sample covariance (np.cov convention, N - 1) of samples (N, P, T, 2)."""
-    means = samples.mean(axis=0)
-    x, y = np.moveaxis(samples - means, -1, 0)
-    xx, xy, yy = ((a * b).sum(axis=0) / max(len(samples) - 1, 1) for a, b in ((x, x), (x, y), (y, y)))
-    return Forecast(means, np.stack([xx, xy, xy, yy], axis=-1).reshape(*means.shape, 2), samples)
+def forecast_from_samples(samples: np.ndarray, center: np.ndarray) -> Forecast:
+    """The Gaussian of samples (N, P, T, 2) located at ``center`` (P, T, 2), the noise-free rollout.
+
+    The covariance is the samples' second moment about the centre (their spread plus the squared offset of their
+    mean). The centre, not the sample mean, is the forecast: noise fed back through the attention makes the
+    average of noisy rollouts drift and less accurate than the noise-free rollout (docs/predictor.md).
+    """
+    x, y = np.moveaxis(samples - center, -1, 0)
+    xx, xy, yy = ((a * b).mean(axis=0) for a, b in ((x, x), (x, y), (y, y)))
+    return Forecast(center, np.stack([xx, xy, xy, yy], axis=-1).reshape(*center.shape, 2), samples)
 
 
 class MlpPredictor(LearnedPredictor):

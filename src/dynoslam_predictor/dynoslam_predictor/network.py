@@ -128,3 +128,11 @@ def rollout(
         state = state.advanced(net(state, pairs, None if noise is None else noise[step]), dt)
         positions.append(state.positions)
     return torch.stack(positions, dim=-1).permute(1, 2, 3, 0)
+
+
+def noise_with_silent_first(horizon: int, groups: int, copies: int, agents: int, generator: torch.Generator) -> Tensor:
+    """Standard normal draws (T, groups * copies, A, 2) for ``state.repeated(copies)``; the first copy of every group
+    gets none: it is the noise-free rollout the Monte-Carlo forecast is centred on."""
+    noise = torch.randn((horizon, groups, copies, agents, 2), generator=generator)
+    noise[:, :, 0] = 0.0
+    return noise.flatten(1, 2)

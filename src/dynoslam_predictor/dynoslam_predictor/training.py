@@ -37,7 +37,7 @@ from dynoslam_predictor.evaluation import (
 from dynoslam_predictor.features import FeatureConfig
 from dynoslam_predictor.interface import Trajectories
 from dynoslam_predictor.models import WEIGHTS_DIR, LearnedPredictor, predictor_from_state
-from dynoslam_predictor.network import NOISE_ROWS, MotionNet, NetConfig, rollout
+from dynoslam_predictor.network import NOISE_ROWS, MotionNet, NetConfig, noise_with_silent_first, rollout
 
 CARD_FORMAT = 1
 MODELS = ('mlp', 'gat')
@@ -90,15 +90,17 @@ def rollout_loss(net: MotionNet, batch: Batch) -> torch.Tensor:
 
 
 def gaussian_nll(net: MotionNet, batch: Batch, samples: int, generator: torch.Generator) -> torch.Tensor:
-    """NLL of the true positions under the per-step sample mean/covariance of ``samples`` rollouts."""
+    """NLL of the true positions under the Monte-Carlo forecast of ``samples`` rollouts: centred on the noise-free
+    rollout, covariance the samples' second moment about it (``forecast_from_samples``)."""
     future, known = batch.target()
-    state = batch.state().repeated(samples)
-    noise = torch.randn((future.shape[2], *state.present.shape, 2), generator=generator)
-    positions = rollout(net, state, future.shape[2], batch.dt, noise).unflatten(0, (len(future), samples))
-    mean = positions.mean(dim=1)
-    centred = positions - mean[:, None]
-    cov = torch.einsum('bnati,bnatj->batij', centred, centred) / (samples - 1) + COVARIANCE_JITTER * torch.eye(2)
-    error = torch.where(known[..., None], future - mean, 0.0)  # no NaN gradients from padding
+    windows, agents, horizon = future.shape[0], future.shape[1], future.shape[2]
+    noise = noise_with_silent_first(horizon, windows, samples + 1, agents, generator)
+    positions = rollout(net, batch.state().repeated(samples + 1), horizon, batch.dt, noise)
+    positions = positions.unflatten(0, (windows, samples + 1))
+    center = positions[:, 0]
+    centred = positions[:, 1:] - center[:, None]
+    cov = torch.einsum('bnati,bnatj->batij', centred, centred) / samples + COVARIANCE_JITTER * torch.eye(2)
+    error = torch.where(known[..., None], future - center, 0.0)  # no NaN gradients from padding
     det = torch.where(known, cov[..., 0, 0] * cov[..., 1, 1] - cov[..., 0, 1] ** 2, 1.0)
     quadratic = (
         cov[..., 1, 1] * error[..., 0] ** 2
