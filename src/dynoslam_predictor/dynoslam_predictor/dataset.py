@@ -27,7 +27,6 @@ import logging
 import os
 import time
 from collections import Counter
-from collections.abc import Callable, Iterator
 from dataclasses import asdict
 from pathlib import Path
 
@@ -43,6 +42,7 @@ from dynoslam_predictor.interface import Trajectories
 from dynoslam_sim.scenario import ScenarioConfig, generate_scenario
 from dynoslam_sim.sensors import SensorConfig
 from dynoslam_sim.simulation import GroundTruth, Observation, Simulation, SimulationConfig, Status
+from dynoslam_tools.parallel import imap_episodes
 
 LOG = logging.getLogger(__name__)
 
@@ -252,17 +252,6 @@ def _read_manifest(directory: Path) -> dict:
     return json.loads((Path(directory) / 'manifest.json').read_text())
 
 
-def _imap(function: Callable[[int], dict], seeds: list[int], workers: int) -> Iterator[dict]:
-    """``function`` over the seeds, in order, in-process or on a 'spawn' pool of ``workers`` processes."""
-    if workers <= 1:
-        yield from map(function, seeds)
-        return
-    import multiprocessing
-
-    with multiprocessing.get_context('spawn').Pool(workers) as pool:
-        yield from pool.imap(function, seeds)
-
-
 def generate(
     out: Path, episodes: int, seed: int, workers: int, progress: bool = True, seeds: list[int] | None = None
 ) -> dict[str, object]:
@@ -286,7 +275,7 @@ def generate(
         total=len(wanted), initial=len(wanted) - len(todo), desc='generate', unit='episode', disable=not progress
     )
     try:
-        for info in _imap(functools.partial(_write_episode, out=out), todo, workers):
+        for info in imap_episodes(functools.partial(_write_episode, out=out), todo, workers):
             _record(manifest, info)
             written += 1
             bar.update()

@@ -29,6 +29,7 @@ from dynoslam_backend.priors import track_histories
 from dynoslam_backend.slam import DynamicSlam
 from dynoslam_predictor.evaluation import WindowSource
 from dynoslam_sim.sensors import SensorConfig
+from dynoslam_tools.parallel import imap_episodes
 
 STREAM_SENSING = 11  # random stream of the per-episode choice of degraded sensing
 
@@ -148,17 +149,9 @@ def extract(data_dir: Path, seeds: Sequence[int], config: ExtractionConfig, work
     job = functools.partial(_extract_episode, data_dir=data_dir, config=config)
     bar = tqdm(total=len(seeds), desc='estimate histories', unit='episode', file=sys.stderr)
     parts: list = []
-    if workers <= 1:
-        for seed in seeds:
-            parts.extend(job(seed))
-            bar.update()
-    else:
-        import multiprocessing
-
-        with multiprocessing.get_context('spawn').Pool(workers) as pool:
-            for windows in pool.imap(job, seeds):
-                parts.extend(windows)
-                bar.update()
+    for windows in imap_episodes(job, seeds, workers):
+        parts.extend(windows)
+        bar.update()
     bar.close()
     windows = HistoryWindows.concatenate(parts, config.dt)
     windows.save(path)

@@ -7,7 +7,6 @@ line and the report run exactly the same code.
 from __future__ import annotations
 
 import math
-import multiprocessing
 import platform
 import sys
 from collections.abc import Callable
@@ -43,10 +42,10 @@ def map_with_progress(function: Callable[[int], dict[str, Any]], seeds: list[int
     """``function`` over the seeds, in order, on ``workers`` processes, with a progress bar on stderr."""
     from tqdm import tqdm
 
-    if workers <= 1:
-        return [function(seed) for seed in tqdm(seeds, desc=label, unit='episode', file=sys.stderr)]
-    with multiprocessing.get_context('spawn').Pool(workers) as pool:
-        return list(tqdm(pool.imap(function, seeds), total=len(seeds), desc=label, unit='episode', file=sys.stderr))
+    from dynoslam_tools.parallel import imap_episodes
+
+    episodes = imap_episodes(function, seeds, workers)
+    return list(tqdm(episodes, total=len(seeds), desc=label, unit='episode', file=sys.stderr))
 
 
 @dataclass(frozen=True)
