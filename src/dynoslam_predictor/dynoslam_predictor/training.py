@@ -380,7 +380,8 @@ def run_train(args: argparse.Namespace) -> dict:
         initial_card = json.loads((args.init / f'{args.model}.json').read_text())
         initial_state = torch.load(args.init / f'{args.model}.pt', weights_only=True)
         config = card_config(initial_card)
-        origin = {'initialised_from': {'card': str(args.init / f'{args.model}.json'), **initial_card['data']}}
+        card_path = str(args.init / f'{args.model}.json')
+        origin = {'initialised_from': {'card': card_path, 'commit': initial_card.get('commit'), **initial_card['data']}}
     config = replace(
         config,
         max_minutes=args.max_minutes,
