@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import re
 import sys
 import time
@@ -170,7 +171,7 @@ def _cost_runs(settings: ReportSettings, times: dict[str, float]) -> dict[str, A
 
     torch.set_num_threads(1)
     stochastic = load_predictor('gat_stochastic')
-    cost: dict[str, Any] = {}
+    cost: dict[str, Any] = {'load_average_1min_before': os.getloadavg()[0]}  # other processes skew the tails
     for count in COST_CROWDS:
         cost[str(count)] = {
             'backend': backend_bench(count, 200, 0, BackendConfig(motion_prior=MotionPrior.CVM)),
@@ -197,13 +198,13 @@ def run_report(settings: ReportSettings) -> dict[str, Any]:
         results['degraded'] = _backend_runs(settings, True, times)
     if 'closed_loop' in settings.sections:
         results['closed_loop'] = _closed_loop_runs(settings, times)
-    if 'ethucy' in settings.sections:
-        results['ethucy'] = _ethucy_runs(times)
     if 'cost' in settings.sections:
         results['cost'] = _timed('cost', times, lambda: _cost_runs(settings, times))
     figures = []
     if 'figures' in settings.sections:
         figures = _timed('figures', times, lambda: _figures(settings, results))
+    if 'ethucy' in settings.sections:
+        results['ethucy'] = _ethucy_runs(times)
     results['wall_time_s'] = {**times, 'total': time.monotonic() - started}
     settings.out.mkdir(parents=True, exist_ok=True)
     (settings.out / 'results.json').write_text(json.dumps(results, indent=1, default=float) + '\n')
@@ -686,7 +687,10 @@ def render(results: dict[str, Any], figures: list[tuple[str, str]]) -> str:
             '',
         ]
     if 'cost' in results:
-        parts += ['## 6. Cost (one core per process)', '', _cost_table(results['cost'], results.get('table1')), '']
+        load = results['cost']['load_average_1min_before']
+        parts += ['## 6. Cost (one core per process)', '',
+                  f'Load average over the minute before: {load:.2f} (on 2 cores; more than 1 means another process '
+                  'was competing for them).', '', _cost_table(results['cost'], results.get('table1')), '']
     if figures:
         parts += ['## Figures', '']
         parts += [f'![{caption}](figures/{name})\n\n*{caption}*\n' for name, caption in figures]
