@@ -496,38 +496,30 @@ def _cost_table(cost: dict[str, Any], table1: dict[str, Any] | None) -> str:
     header = ['what', *(f'{n} pedestrians: median / p95 [ms]' for n in COST_CROWDS), 'reference [ms]']
     parts = (
         ('backend update (CVM prior)', 'backend', 'backend, per window (CV)'),
-        ('stochastic-GAT forecast, 32 samples x 20 steps', 'forecast', 'backend, per window (stochastic GAT)'),
+        ('stochastic-GAT forecast, 32 samples x 20 steps', 'forecast', None),
         ('stochastic-GAT forecast, 20 samples x 20 steps', 'forecast_20x20', 'forecast, 20 samples x 20 steps'),
         ('MPC solve (covariance constraints)', 'mpc', 'MPC solve (with covariances)'),
     )
     rows = []
     for label, key, reference in parts:
         cells = [f'{cost[str(n)][key]["median_ms"]:.1f} / {cost[str(n)][key]["p95_ms"]:.1f}' for n in COST_CROWDS]
-        rows.append([label, *cells, f'{REFERENCE_COST_MS[reference]:.1f} ({reference})'])
-    rows.append(
-        [
-            'data generation, per 0.1 s frame',
-            f'{cost["generation_ms_per_frame"]:.1f} (1–15 pedestrians)',
-            '',
-            '',
-            f'{REFERENCE_COST_MS["data generation, per 0.1 s frame"]:.1f}',
-        ]
-    )
-    if table1:
-        for method in METHODS:
-            summary = table1[method]['summary']
-            update, forecast = summary.get('update_latencies_ms'), summary.get('forecast_latencies_ms')
-            if update and forecast:
-                rows.append(
-                    [
-                        f'online step with the {LABELS[method]} prior (update + forecast, 1–15 pedestrians)',
-                        f'{update["median"] + forecast["median"]:.1f} / {update["p95"] + forecast["p95"]:.1f}',
-                        '',
-                        '',
-                        '',
-                    ]
-                )
+        rows.append([label, *cells, _reference(reference)])
+    generation, label = f'{cost["generation_ms_per_frame"]:.1f} (1–15 pedestrians)', 'data generation, per 0.1 s frame'
+    rows.append([label, generation, '', '', _reference(label)])
+    online_references = {'cvm': 'backend, per window (CV)', 'gat_stochastic': 'backend, per window (stochastic GAT)'}
+    for method in METHODS if table1 else ():
+        summary = table1[method]['summary']
+        update, forecast = summary.get('update_latencies_ms'), summary.get('forecast_latencies_ms')
+        if update and forecast:
+            label = f'online step, {LABELS[method]} prior (update + forecast, percentiles added; 1–15 pedestrians)'
+            step = f'{update["median"] + forecast["median"]:.1f} / {update["p95"] + forecast["p95"]:.1f}'
+            rows.append([label, step, '', '', _reference(online_references.get(method))])
     return _table(header, rows)
+
+
+def _reference(name: str | None) -> str:
+    """A measured figure of the reference code, with what it measured."""
+    return '–' if name is None else f'{REFERENCE_COST_MS[name]:.1f} ({name})'
 
 
 def _ratio(results: dict[str, Any], section: str, method: str, key: str) -> float | None:
