@@ -714,6 +714,7 @@ def add_report_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--closed-loop-perception', choices=('ground_truth', 'slam'), default='ground_truth')
     parser.add_argument('--workers', type=int, default=2)
     parser.add_argument('--sections', nargs='+', choices=SECTIONS, default=list(SECTIONS))
+    parser.add_argument('--json', action='store_true')
 
 
 def run_report_command(args: argparse.Namespace) -> dict[str, Any]:
