@@ -83,7 +83,7 @@ class ReportSettings:
     data: Path
     out: Path = Path('docs')
     readme: Path | None = Path('README.md')
-    episodes: int = 200
+    episodes: int = 500  # the whole test split
     closed_loop_episodes: int = 200
     closed_loop_perception: str = 'ground_truth'
     workers: int = 2
@@ -565,6 +565,68 @@ def headline(results: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _mean(results: dict[str, Any], section: str, method: str, key: str) -> float | None:
+    value = _value(results.get(section, {}).get(method, {}).get('summary', {}), key)
+    return None if value is None else value['mean']
+
+
+def _goal(label: str, value: float | None, met: Callable[[float], bool], unit: str = '×') -> list[str]:
+    if value is None:
+        return [label, 'not run', '–']
+    shown = f'{100 * value:.1f} %' if unit == '%' else f'{value:.3f}' if unit == 'm' else f'{value:.2f} ×'
+    return [label, shown, 'yes' if met(value) else '**no**']
+
+
+def goal_rows(results: dict[str, Any]) -> list[list[str]]:
+    """Each goal of issue 5 with the figure of this report that decides it."""
+    rows = []
+    for method, bound in (('gat_stochastic', 0.75), ('gat', 0.85)):
+        for horizon, label in ((10, '1 s'), (20, '2 s')):
+            ratio = _ratio(results, 'table1', method, f'online_pred_rmse_{horizon}')
+            goal = f'{LABELS[method]} Pred RMSE {label} ≤ {bound} × CVM (online)'
+            rows.append(_goal(goal, ratio, lambda r, b=bound: r <= b))
+    for level, target in (('1sigma', 0.393), ('2sigma', 0.865)):
+        for horizon, label in ((10, '1 s'), (20, '2 s')):
+            share = _mean(results, 'table1', 'gat_stochastic', f'online_pred_coverage_{level}_{horizon}')
+            rows.append(_goal(f'stochastic GAT {level[0]}σ coverage {label} = {100 * target:.1f} ± 3 %', share,
+                              lambda c, t=target: abs(c - t) <= 0.03, '%'))
+    cvm_lm = _value(results.get('table1', {}).get('cvm', {}).get('summary', {}), 'online_lm_rmse')
+    for method in ('gat', 'gat_stochastic'):
+        lm = _mean(results, 'table1', method, 'online_lm_rmse')
+        high = cvm_lm['ci95'][1] if cvm_lm else math.inf
+        rows.append(_goal(f'{LABELS[method]} LM RMSE, full sensing, no worse than CVM (≤ its upper 95 % bound)', lm,
+                          lambda v, h=high: v <= h, 'm'))
+    degraded = _ratio(results, 'degraded', 'gat_stochastic', 'online_lm_rmse')
+    rows.append(_goal('stochastic GAT LM RMSE, degraded sensing, ≤ 0.9 × CVM', degraded, lambda r: r <= 0.9))
+    loop = results.get('closed_loop', {})
+    if 'gat_stochastic' in loop and 'cvm' in loop:
+        near = [_value(loop[k], 'near_miss')['mean'] for k in ('gat_stochastic', 'cvm')]
+        success = [_value(loop[k], 'success')['mean'] for k in ('gat_stochastic', 'cvm')]
+        rows.append([
+            'closed loop: stochastic GAT fewer near misses than CVM at equal or better success',
+            f'near misses {100 * near[0]:.1f} % vs {100 * near[1]:.1f} %, success {100 * success[0]:.1f} % vs '
+            f'{100 * success[1]:.1f} %',
+            'yes' if near[0] < near[1] and success[0] >= success[1] else '**no**',
+        ])
+    gat = results.get('ethucy', {}).get('gat', {})
+    stochastic = results.get('ethucy', {}).get('gat_stochastic', {})
+    cvm = results.get('ethucy', {}).get('cvm', {})
+    if 'average' in gat and 'average' in cvm:
+        for key in ('ade', 'fde'):
+            ratio = gat['average'][key] / cvm['average'][key]
+            rows.append(_goal(f'ETH/UCY deterministic GAT {key.upper()} ≤ 0.9 × CVM', ratio, lambda r: r <= 0.9))
+    if 'average' in stochastic:
+        for key, bound in (('best_ade', 0.30), ('best_fde', 0.55)):
+            rows.append(_goal(f'ETH/UCY best of 20 {key[5:].upper()} ≤ {bound} m', stochastic['average'][key],
+                              lambda v, b=bound: v <= b, 'm'))
+    cost = results.get('cost')
+    if cost:
+        p95 = cost['15']['forecast']['p95_ms']
+        rows.append(['stochastic forecast, 15 pedestrians x 32 samples x 20 steps, p95 ≤ 10 ms', f'{p95:.1f} ms',
+                     'yes' if p95 <= 10.0 else '**no**'])
+    return rows
+
+
 def _discussion(results: dict[str, Any]) -> list[str]:
     """Where we match the paper, beat it, or do not: statements computed from the results."""
     lines = []
@@ -652,7 +714,8 @@ def render(results: dict[str, Any], figures: list[tuple[str, str]]) -> str:
         parts += [
             '## 3. Forecast calibration (online, from the SLAM estimates)',
             '',
-            'Deterministic forecasts (MLP, GAT, no prior) have no covariance and no row.',
+            'The "no kinematic factor" rows are CVM extrapolations of its estimates (as in Table I); the MLP and '
+            'the deterministic GAT give no covariance and have no row.',
             '',
             _calibration_table(results),
             '',
@@ -686,6 +749,8 @@ def render(results: dict[str, Any], figures: list[tuple[str, str]]) -> str:
     if figures:
         parts += ['## Figures', '']
         parts += [f'![{caption}](figures/{name})\n\n*{caption}*\n' for name, caption in figures]
+    parts += ['## Goals of the learned-prior work (issue 5), checked', '',
+              _table(['goal', 'measured', 'met'], goal_rows(results)), '']
     parts += ['## Discussion', '', *_discussion(results), '']
     parts += ['## Wall time', '', _table(['part', 'minutes'], [[k, f'{v / 60:.1f}'] for k, v in wall.items()]), '']
     return '\n'.join(parts)
@@ -709,7 +774,7 @@ def add_report_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--data', type=Path, required=True, help='the generated dataset (its test split is used)')
     parser.add_argument('--out', type=Path, default=Path('docs'), help='where RESULTS.md and figures/ go')
     parser.add_argument('--readme', type=Path, default=Path('README.md'), help='README whose results block to update')
-    parser.add_argument('--episodes', type=int, default=200, help='test episodes per backend method')
+    parser.add_argument('--episodes', type=int, default=500, help='test episodes per backend method (default: all)')
     parser.add_argument('--closed-loop-episodes', type=int, default=200)
     parser.add_argument('--closed-loop-perception', choices=('ground_truth', 'slam'), default='ground_truth')
     parser.add_argument('--workers', type=int, default=2)
