@@ -54,9 +54,11 @@ def test_results_json_and_wall_time(report: tuple[Path, dict]) -> None:
     stored = json.loads((root / 'docs' / 'results.json').read_text())
     assert stored['settings']['episodes'] == '1' and stored['machine']['cpus'] >= 1
     assert set(stored['closed_loop']) == {'none', 'cvm', 'gat', 'gat_stochastic_mean_only', 'gat_stochastic'}
-    distances = stored['table1']['gat_stochastic']['squared_mahalanobis']['20']
+    distances = results['table1']['gat_stochastic']['squared_mahalanobis'][20]
     assert len(distances) > 10 and min(distances) >= 0.0
-    assert stored['table1']['gat']['squared_mahalanobis']['20'] == []  # deterministic: no covariance
+    assert results['table1']['gat']['squared_mahalanobis'][20] == []  # deterministic: no covariance
+    assert 'squared_mahalanobis' not in stored['table1']['gat_stochastic']  # figure data only, not stored
+    assert stored['table1']['gat_stochastic']['summary']['episodes'] == 1
     assert results['wall_time_s']['total'] >= sum(v for k, v in results['wall_time_s'].items() if k != 'total') - 1
 
 

@@ -2,7 +2,8 @@
 
 Every number on the page comes from a run made here (test split of the dataset, shipped weights) or from the
 paper and its reference code as quoted in ``../shared/docs/evaluation-protocol.md`` (the constants below).
-The raw results are kept beside the page (``results.json``).
+The summaries behind the page are kept beside it (``results.json``; without the per-forecast distances of the
+calibration figure, which run to tens of MB).
 """
 
 from __future__ import annotations
@@ -207,12 +208,24 @@ def run_report(settings: ReportSettings) -> dict[str, Any]:
         results['ethucy'] = _ethucy_runs(times)
     results['wall_time_s'] = {**times, 'total': time.monotonic() - started}
     settings.out.mkdir(parents=True, exist_ok=True)
-    (settings.out / 'results.json').write_text(json.dumps(results, indent=1, default=float) + '\n')
+    (settings.out / 'results.json').write_text(json.dumps(storable(results), indent=1, default=float) + '\n')
     page = render(results, figures)
     (settings.out / 'RESULTS.md').write_text(page)
     if settings.readme is not None and settings.readme.is_file():
         _update_readme(settings.readme, results)
     return results
+
+
+def storable(results: dict[str, Any]) -> dict[str, Any]:
+    """``results`` without the pooled squared Mahalanobis distances (only the calibration figure needs them)."""
+    stored = dict(results)
+    for section in ('table1', 'degraded'):
+        if section in stored:
+            stored[section] = {
+                method: {k: v for k, v in run.items() if k != 'squared_mahalanobis'}
+                for method, run in stored[section].items()
+            }
+    return stored
 
 
 # -- figures ------------------------------------------------------------------------------------------------
