@@ -83,10 +83,6 @@ class HistoryWindows(WindowSource):
             dt,
         )
 
-    def subset(self, windows: np.ndarray) -> HistoryWindows:
-        """The windows ``windows`` (sorted rows) only."""
-        return HistoryWindows.concatenate([self.window(row) for row in windows], self.dt)
-
     def save(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         partial = path.with_suffix('.partial.npz')

@@ -158,7 +158,7 @@ def _ethucy_runs(times: dict[str, float]) -> dict[str, Any]:
     return runs
 
 
-def _cost_runs(settings: ReportSettings, times: dict[str, float]) -> dict[str, Any]:
+def _cost_runs() -> dict[str, Any]:
     """Backend update, stochastic forecast and MPC solve latency per crowd size; generation time per frame."""
     import torch
 
@@ -200,7 +200,7 @@ def run_report(settings: ReportSettings) -> dict[str, Any]:
     if 'closed_loop' in settings.sections:
         results['closed_loop'] = _closed_loop_runs(settings, times)
     if 'cost' in settings.sections:
-        results['cost'] = _timed('cost', times, lambda: _cost_runs(settings, times))
+        results['cost'] = _timed('cost', times, _cost_runs)
     figures = []
     if 'figures' in settings.sections:
         figures = _timed('figures', times, lambda: _figures(settings, results))
@@ -243,7 +243,7 @@ def _figures(settings: ReportSettings, results: dict[str, Any]) -> list[tuple[st
         written.append(('forecast_cvm_vs_gat.png', scene['caption']))
         figures.slam_episode(directory / 'slam_episode.png', **scene['slam'])
         written.append(('slam_episode.png', f'Online SLAM estimates against the truth, test episode {scene["seed"]}.'))
-    run = _closed_loop_example(settings)
+    run = _closed_loop_example()
     figures.closed_loop_run(directory / 'closed_loop.png', **run['trajectory'], title=run['title'])
     written.append(('closed_loop.png', run['caption']))
     curves = {}
@@ -334,7 +334,7 @@ def _forecast_scene(data: Path) -> dict[str, Any] | None:
     }
 
 
-def _closed_loop_example(settings: ReportSettings) -> dict[str, Any]:
+def _closed_loop_example() -> dict[str, Any]:
     """The default scenario (seed 0) driven with stochastic-GAT forecasts, SLAM perception."""
     from dynoslam_planner.closed_loop import ClosedLoopConfig, run_episode
     from dynoslam_predictor.slam_priors import make_planner_forecaster
