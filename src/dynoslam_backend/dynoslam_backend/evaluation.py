@@ -177,11 +177,12 @@ def _forecast_metrics(predicted: list[np.ndarray], covariances: list[np.ndarray]
     return result
 
 
-def _future(recording: Recording, step: int, pedestrian: int, horizon: int) -> np.ndarray:
-    """True positions at steps step+1..step+horizon (NaN past the end of the episode)."""
+def true_future(recording: Recording, step: int, pedestrian: int, horizon: int) -> np.ndarray:
+    """True positions at steps step+1..step+horizon (NaN past the end of the episode, and for clutter)."""
     future = np.full((horizon, 2), np.nan)
     for h in range(1, min(horizon, len(recording.truth) - 1 - step) + 1):
-        future[h - 1] = _true_position(recording.truth[step + h], pedestrian)
+        if (position := _true_position(recording.truth[step + h], pedestrian)) is not None:
+            future[h - 1] = position
     return future
 
 
@@ -195,7 +196,7 @@ def evaluate_online(
     filtered, smoothed = _Pairs(), _Pairs()
     detected_at: list[set[int]] = []
     robot_nees, pedestrian_nees, latencies, forecast_latencies = [], [], [], []
-    predicted, covariances, true_future = [], [], []
+    predicted, covariances, truths = [], [], []
     priors: dict[int, VelocityPrior] = {}
     for step, (step_input, truth) in enumerate(zip(recording.inputs, recording.truth, strict=True)):
         start = time.perf_counter()
@@ -214,7 +215,7 @@ def evaluate_online(
         step_forecasts = forecaster(slam, estimate, step_dt)
         forecast_latencies.append(time.perf_counter() - start)
         priors = step_forecasts.velocity_priors
-        _collect_forecasts(recording, step, estimate, step_forecasts, predicted, covariances, true_future)
+        _collect_forecasts(recording, step, estimate, step_forecasts, predicted, covariances, truths)
         for retired, pose, positions in slam.pop_retired():
             smoothed.add(pose, recording.truth[retired], positions, detected_at[retired])
     for retired, pose, positions in slam.window():
@@ -222,7 +223,7 @@ def evaluate_online(
     return {
         **filtered.metrics('online_'),
         **smoothed.metrics('smoothed_'),
-        **{f'online_pred_{k}': v for k, v in _forecast_metrics(predicted, covariances, true_future).items()},
+        **{f'online_pred_{k}': v for k, v in _forecast_metrics(predicted, covariances, truths).items()},
         'online_robot_nees': float(np.mean(robot_nees)),
         'online_robot_nees_count': len(robot_nees),
         'online_pedestrian_nees': float(np.mean(pedestrian_nees)) if pedestrian_nees else float('nan'),
@@ -250,7 +251,7 @@ def _collect_forecasts(
     step_forecasts: StepForecasts,
     predicted: list,
     covariances: list,
-    true_future: list,
+    truths: list,
 ) -> None:
     """The forecasts of every detected pedestrian, against the true future."""
     if step + 1 >= len(recording.truth):
@@ -262,14 +263,14 @@ def _collect_forecasts(
             continue
         predicted.append(forecast[0])
         covariances.append(forecast[1])
-        true_future.append(_future(recording, step, pedestrian.pedestrian, len(forecast[0])))
+        truths.append(true_future(recording, step, pedestrian.pedestrian, len(forecast[0])))
 
 
 def evaluate_windowed(recording: Recording, config: EvaluationConfig) -> dict[str, object]:
     """Mean over windows of the per-window metrics, plus CV forecasts from each window's end."""
     window = config.backend.window_steps
     per_window, solve_times = [], []
-    predicted, true_future = [], []
+    predicted, truths = [], []
     for start in range(0, len(recording.inputs) - 1, window):
         steps = recording.inputs[start : start + window]
         if len(steps) < 2:
@@ -289,10 +290,10 @@ def evaluate_windowed(recording: Recording, config: EvaluationConfig) -> dict[st
             velocity = (solved[-1].pedestrians[pedestrian] - solved[-2].pedestrians[pedestrian]) / dt
             steps_ahead = np.arange(1, config.forecast_horizon + 1)[:, None] * dt
             predicted.append(solved[-1].pedestrians[pedestrian] + steps_ahead * velocity)
-            true_future.append(_future(recording, last, pedestrian, config.forecast_horizon))
+            truths.append(true_future(recording, last, pedestrian, config.forecast_horizon))
     result: dict[str, object] = {key: float(np.nanmean([w[key] for w in per_window])) for key in per_window[0]}
     if predicted:
-        errors = metrics.prediction_errors(np.array(predicted), np.array(true_future), HORIZONS)
+        errors = metrics.prediction_errors(np.array(predicted), np.array(truths), HORIZONS)
         result.update({f'windowed_pred_{k}': v for k, v in errors.items()})
     result['window_solve_s'] = solve_times
     return result

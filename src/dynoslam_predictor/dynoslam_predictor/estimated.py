@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from dynoslam_backend.evaluation import Recording
+from dynoslam_backend.evaluation import Recording, true_future
 from dynoslam_backend.graph import BackendConfig
 from dynoslam_backend.priors import track_histories
 from dynoslam_backend.slam import DynamicSlam
@@ -95,17 +95,6 @@ class HistoryWindows(WindowSource):
             return cls(data['past'], data['future'], data['robot'], data['offsets'], float(data['dt']))
 
 
-def _true_future(recording: Recording, step: int, ids: list[int], horizon: int) -> np.ndarray:
-    """(P, horizon, 2) true positions after ``step``; NaN for ids without truth (clutter) or past the end."""
-    future = np.full((len(ids), horizon, 2), np.nan)
-    for offset in range(1, min(horizon, len(recording.truth) - 1 - step) + 1):
-        truth = recording.truth[step + offset]
-        for row, pedestrian in enumerate(ids):
-            if 1 <= pedestrian <= len(truth.positions):
-                future[row, offset - 1] = truth.positions[pedestrian - 1]
-    return future
-
-
 def episode_windows(
     recording: Recording, config: ExtractionConfig, backend: BackendConfig | None = None
 ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -119,7 +108,7 @@ def episode_windows(
         tracks = track_histories(slam, estimate, config.history + 1)
         if tracks is None:
             continue
-        future = _true_future(recording, step, tracks.ids, config.horizon)
+        future = np.array([true_future(recording, step, pedestrian, config.horizon) for pedestrian in tracks.ids])
         windows.append((tracks.positions, future, tracks.robot[-2:]))
     return windows
 

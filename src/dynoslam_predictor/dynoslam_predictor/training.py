@@ -359,19 +359,11 @@ def seed_ranges(seeds: list[int]) -> str:
     return ', '.join(ranges)
 
 
-def _training_data(args: argparse.Namespace, split: str, seeds: list[int], config: TrainingConfig) -> TrainingData:
-    """The episodes ``seeds`` of ``split``: true tracks, or windows of the backend's estimates (``--histories``)."""
+def run_train(args: argparse.Namespace) -> dict:
+    """``dynoslam train``: train on ``--data``'s train split, evaluate on its test split, save; the card."""
     from dynoslam_predictor.dataset import load_trajectories
     from dynoslam_predictor.estimated import ExtractionConfig, extract
 
-    if args.histories == 'estimated':
-        return extract(args.data, seeds, ExtractionConfig(config.history, config.horizon), args.workers)
-    scenes = load_trajectories(args.data, split)
-    return [scenes[index] for index in np.searchsorted(generated_seeds(args.data, split), seeds)]
-
-
-def run_train(args: argparse.Namespace) -> dict:
-    """``dynoslam train``: train on ``--data``'s train split, evaluate on its test split, save; the card."""
     torch.set_num_threads(args.threads)
     seeds = generated_seeds(args.data, 'train', args.limit)
     split = len(seeds) - max(1, round(args.val_fraction * len(seeds)))
@@ -388,8 +380,13 @@ def run_train(args: argparse.Namespace) -> dict:
         max_steps=args.max_steps,
         learning_rate=args.learning_rate or config.learning_rate,
     )
-    train_data = _training_data(args, 'train', seeds[:split], config)
-    val_data = _training_data(args, 'train', seeds[split:], config)
+    extraction = ExtractionConfig(config.history, config.horizon)
+    if args.histories == 'estimated':
+        parts = (seeds[:split], seeds[split:])
+        train_data, val_data = (extract(args.data, part, extraction, args.workers) for part in parts)
+    else:
+        scenes = load_trajectories(args.data, 'train', args.limit)
+        train_data, val_data = scenes[:split], scenes[split:]
     predictor, card = train(args.model, train_data, val_data, args.seed, config, not args.no_progress, initial_state)
     card['data'] |= {
         'directory': str(args.data),
@@ -399,13 +396,11 @@ def run_train(args: argparse.Namespace) -> dict:
         **origin,
     }
     if args.test_windows:
-        from dynoslam_predictor.dataset import load_trajectories
-
         test_seeds = generated_seeds(args.data, 'test')
         card['data']['test_seeds'] = seed_ranges(test_seeds)
         card['metrics']['test'] = test_metrics(predictor, card, load_trajectories(args.data, 'test'), args.test_windows)
         if args.histories == 'estimated':
-            test_data = _training_data(args, 'test', test_seeds, config)
+            test_data = extract(args.data, test_seeds, extraction, args.workers)
             card['metrics']['test_estimated'] = test_metrics(predictor, card, test_data, args.test_windows)
     save(predictor, card, args.out, args.model)
     return card
