@@ -13,18 +13,20 @@ from dynoslam_common.ros_env import confine_to_localhost
 
 REPO = Path(__file__).resolve().parents[1]
 confine_to_localhost(os.environ)  # the test process itself, before anything imports rclpy; tests never opt in
-_DOMAINS_PER_WORKER = 50
 # Two test runs on one machine (two checkouts) must not share domains: DYNOSLAM_TEST_DOMAIN_BASE moves the
-# 100 domains this run uses (default 1..100; Fast DDS's port mapping allows ids up to 232).
+# domains this run uses and DYNOSLAM_TEST_DOMAIN_COUNT says how many (default 1..100; Fast DDS's port mapping
+# allows ids up to 232).
 _DOMAIN_BASE = int(os.environ.get('DYNOSLAM_TEST_DOMAIN_BASE', '1'))
+_DOMAIN_COUNT = max(2, int(os.environ.get('DYNOSLAM_TEST_DOMAIN_COUNT', '100')))
+_DOMAINS_PER_WORKER = _DOMAIN_COUNT // 2
 _domain_counter = itertools.count()
 
 
 def _next_domain_id() -> int:
-    """A domain id no other running test of this run uses: 100 from the base, split between xdist workers."""
+    """A domain id no other running test of this run uses: the run's range, split between two xdist workers."""
     worker = os.environ.get('PYTEST_XDIST_WORKER', 'gw0')
     index = int(worker[2:]) if worker[2:].isdigit() else 0
-    return _DOMAIN_BASE + (index * _DOMAINS_PER_WORKER + next(_domain_counter) % _DOMAINS_PER_WORKER) % 100
+    return _DOMAIN_BASE + (index * _DOMAINS_PER_WORKER + next(_domain_counter) % _DOMAINS_PER_WORKER) % _DOMAIN_COUNT
 
 
 @pytest.fixture
