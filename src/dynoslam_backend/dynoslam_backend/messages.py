@@ -14,7 +14,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from dynoslam_backend.graph import Track
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput
 from dynoslam_backend.landmarks import LandmarkEstimate
-from dynoslam_backend.slam import PedestrianEstimate, StepEstimate
+from dynoslam_backend.slam import PedestrianEstimate, StepEstimate, map_frame_covariance
 from dynoslam_common.prediction_messages import map_header
 from dynoslam_common.ros_geometry import yaw_quaternion
 from dynoslam_msgs.msg import AgentState, AgentStateArray, RangeBearingArray
@@ -50,19 +50,6 @@ def detections_input(message: RangeBearingArray) -> DetectionsInput:
         range_stds=np.array([d.range_std for d in detections], dtype=float),
         bearing_stds=np.array([d.bearing_std for d in detections], dtype=float),
     )
-
-
-def map_frame_covariance(pose: np.ndarray, tangent_covariance: np.ndarray) -> np.ndarray:
-    """Pose2 covariance from tangent (robot-frame x, y; theta) to map-frame coordinates (x, y, yaw).
-
-    GTSAM perturbs a Pose2 on the right, p * Exp(xi), so xi's x, y are in the robot frame: to first order
-    the map-frame error is J xi with J = blockdiag(R(theta), 1), hence R Sxy R^T for the position block,
-    R Sxy,theta for the position-yaw cross terms and Stheta unchanged.
-    """
-    jacobian = np.eye(3)
-    cos, sin = math.cos(pose[2]), math.sin(pose[2])
-    jacobian[:2, :2] = [[cos, -sin], [sin, cos]]
-    return jacobian @ tangent_covariance @ jacobian.T
 
 
 def robot_pose_message(estimate: StepEstimate) -> PoseWithCovarianceStamped:

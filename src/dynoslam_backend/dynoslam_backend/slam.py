@@ -82,6 +82,19 @@ class StepEstimate:
     problems: list[str]  # what was dropped or recovered from in this step
 
 
+def map_frame_covariance(pose: np.ndarray, tangent_covariance: np.ndarray) -> np.ndarray:
+    """Pose2 covariance from tangent (robot-frame x, y; theta) to map-frame coordinates (x, y, yaw).
+
+    GTSAM perturbs a Pose2 on the right, p * Exp(xi), so xi's x, y are in the robot frame: to first order
+    the map-frame error is J xi with J = blockdiag(R(theta), 1), hence R Sxy R^T for the position block,
+    R Sxy,theta for the position-yaw cross terms and Stheta unchanged.
+    """
+    jacobian = np.eye(3)
+    cos, sin = np.cos(pose[2]), np.sin(pose[2])
+    jacobian[:2, :2] = [[cos, -sin], [sin, cos]]
+    return jacobian @ tangent_covariance @ jacobian.T
+
+
 def _pose_array(pose: gtsam.Pose2) -> np.ndarray:
     return np.array([pose.x(), pose.y(), pose.theta()])
 

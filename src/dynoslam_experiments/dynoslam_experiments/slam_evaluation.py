@@ -27,19 +27,20 @@ import gtsam
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from dynoslam_backend.association import Associator, predict_pose
 from dynoslam_backend.forecast import cvm_forecast
 from dynoslam_backend.graph import BackendConfig, VelocityPrior
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput, StepInput
 from dynoslam_backend.slam import DynamicSlam, StepEstimate
+from dynoslam_backend.tracking import SweepTracker
 from dynoslam_backend.windowed import solve_window
 from dynoslam_common import metrics
+from dynoslam_common.agent_ids import Association
 from dynoslam_common.metrics import Calibration, MeanInterval, Percentiles, PredictionErrors, mean_interval
 from dynoslam_common.records import NOT_STORED
 from dynoslam_experiments.tracking_metrics import ClearMot, MotMetrics
 from dynoslam_sim.controller import GoToGoalController
 from dynoslam_sim.scenario import ScenarioConfig, generate_scenario
-from dynoslam_sim.sensors import Association, Detections, SensorConfig
+from dynoslam_sim.sensors import Detections, SensorConfig
 from dynoslam_sim.simulation import GroundTruth, Simulation, SimulationConfig, Status
 
 
@@ -379,17 +380,14 @@ def evaluate_online(
     robot_nees, pedestrian_nees, latencies, forecast_latencies = [], [], [], []
     predicted, covariances, truths = [], [], []
     priors: dict[int, VelocityPrior] = {}
-    associator = Associator() if config.sensors.association is Association.NONE else None
-    mot, estimate = ClearMot(), None
+    tracker = SweepTracker() if config.sensors.association is Association.NONE else None
+    mot = ClearMot()
     for step, (step_input, truth) in enumerate(zip(recording.inputs, recording.truth, strict=True)):
         start = time.perf_counter()
-        if associator is not None:
-            before = recording.inputs[step - 1] if step else None
-            step_input = _associated(associator, slam, estimate, step_input, before)
-        estimate = slam.update(step_input, priors)
+        estimate = slam.update(step_input, priors) if tracker is None else tracker.update(slam, step_input, priors)
         latencies.append(time.perf_counter() - start)
-        if associator is not None:
-            moving = associator.moving
+        if tracker is not None:
+            moving = tracker.moving
             reported = [p for p in estimate.pedestrians if p.detected and p.pedestrian in moving]
             tracks = {p.pedestrian: p.position for p in reported}
             mot.add(_visible(truth, config.sensors), tracks)
@@ -411,7 +409,7 @@ def evaluate_online(
             smoothed.add(pose, recording.truth[retired], positions, detected_at[retired])
     for retired, pose, positions in slam.window():
         smoothed.add(pose, recording.truth[retired], positions, detected_at[retired])
-    landmark_rmse, landmark_nees, landmark_count = _landmark_accuracy(slam, recording.truth[-1], associator is None)
+    landmark_rmse, landmark_nees, landmark_count = _landmark_accuracy(slam, recording.truth[-1], tracker is None)
     return OnlineMetrics(
         filtered=filtered.accuracy(),
         smoothed=smoothed.accuracy(),
@@ -425,35 +423,8 @@ def evaluate_online(
         landmark_rmse=landmark_rmse,
         landmark_nees=landmark_nees,
         landmark_count=landmark_count,
-        tracking=mot.result() if associator is not None else None,
+        tracking=mot.result() if tracker is not None else None,
     )
-
-
-def _associated(
-    associator: Associator,
-    slam: DynamicSlam,
-    last: StepEstimate | None,
-    step_input: StepInput,
-    before: StepInput | None,
-) -> StepInput:
-    """The sweep with the ids of the backend's own association, at the pose predicted from the last estimate."""
-    if last is None:
-        start = slam.initial_pose
-        pose, covariance, dt = np.array([start.x(), start.y(), start.theta()]), slam.initial_covariance, 0.0
-    else:
-        dt = (step_input.time_ns - before.time_ns) * 1e-9
-        pose, covariance = predict_pose(last.robot_pose, _map_covariance(last), step_input.odometry, dt)
-    association = associator.associate(step_input.detections, pose, covariance, dt)
-    slam.add_landmark_history(association.landmark_history)
-    return StepInput(step_input.time_ns, step_input.odometry, association.detections)
-
-
-def _map_covariance(estimate: StepEstimate) -> np.ndarray:
-    """The robot covariance with its position block in the map frame (the association's detection points)."""
-    theta = estimate.robot_pose[2]
-    rotation = np.eye(3)
-    rotation[:2, :2] = [[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]]
-    return rotation @ estimate.robot_covariance @ rotation.T
 
 
 def _visible(truth: GroundTruth, sensors: SensorConfig) -> dict[int, np.ndarray]:

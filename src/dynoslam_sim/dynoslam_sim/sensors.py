@@ -2,23 +2,15 @@
 
 from __future__ import annotations
 
-import enum
 import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from dynoslam_common.agent_ids import CLUTTER_ID_BASE
+from dynoslam_common.agent_ids import CLUTTER_ID_BASE, Association
 from dynoslam_sim.hsfm import wrap_angle
 
 __all__ = ['CLUTTER_ID_BASE', 'Association', 'Detections', 'Odometry', 'SensorConfig', 'Sensors']
-
-
-class Association(enum.StrEnum):
-    """What the sensor knows of the identity of what it detects."""
-
-    IDS = 'ids'  # every detection carries its agent's id (the paper's sensor)
-    NONE = 'none'  # no ids (all 0): the backend associates the detections itself
 
 
 @dataclass(frozen=True)
