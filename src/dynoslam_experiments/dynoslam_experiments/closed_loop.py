@@ -6,8 +6,10 @@ held-out seeds by default (``dynoslam_common.seeds.HELD_OUT_FIRST_SEED``: no shi
 Perception ``ground_truth`` feeds
 the planner the true robot pose and the true states of the pedestrians within sensor range; ``slam`` feeds
 it the backend's filtered estimates (``perceived_goal_reached`` counts the episodes where the perceived pose
-reached the goal: with SLAM, the gap to ``success`` is localisation drift). Forecasts: ``none`` holds every
-pedestrian where it is now (with its position covariance); ``cvm`` is the backend's constant-velocity
+reached the goal: with SLAM, the gap to ``success`` is localisation drift). With ``association`` ``none`` the
+sensor gives no ids and the backend associates every sweep itself (:class:`~dynoslam_backend.tracking.SweepTracker`,
+the node's code path): the planner then sees the backend's tracks and the posts it found. Forecasts: ``none``
+holds every pedestrian where it is now (with its position covariance); ``cvm`` is the backend's constant-velocity
 forecast with propagated covariance.
 
 Metrics (``ClosedLoopEpisode``) are the ones social-navigation benchmarks compare (CrowdNav: success,
@@ -31,6 +33,8 @@ from dynoslam_backend.forecast import cvm_forecast
 from dynoslam_backend.graph import BackendConfig
 from dynoslam_backend.inputs import OdometryInput, StepInput
 from dynoslam_backend.slam import DynamicSlam, PedestrianEstimate
+from dynoslam_backend.tracking import SweepTracker
+from dynoslam_common.agent_ids import Association
 from dynoslam_common.forecasts import PedestrianForecast, static_obstacle
 from dynoslam_common.metrics import MeanInterval, Percentiles, mean_interval, rate_interval
 from dynoslam_common.padding import padded
@@ -38,6 +42,7 @@ from dynoslam_common.records import NOT_STORED
 from dynoslam_experiments.slam_evaluation import detections_input
 from dynoslam_planner.mpc import MpcPlanner, PlannerConfig, PlanStatus
 from dynoslam_sim.scenario import Scenario, ScenarioConfig, generate_scenario
+from dynoslam_sim.sensors import SensorConfig
 from dynoslam_sim.simulation import GroundTruth, Simulation, SimulationConfig, Status
 
 PERCEPTIONS = ('ground_truth', 'slam')
@@ -66,10 +71,13 @@ class ClosedLoopConfig:
     intimate_space: float = 0.45  # Hall's intimate zone, between the bodies [m]
     personal_space: float = 1.2  # Hall's personal zone (0.45-1.2 m), between the bodies [m]
     stall_speed: float = 0.1  # slower than this (true speed over a tick) counts as stalled [m/s]
+    association: Association = Association.IDS  # none: the sensor gives no ids, the backend associates (slam only)
 
     def __post_init__(self) -> None:
         if self.perception not in PERCEPTIONS or self.predictor not in PREDICTORS:
             raise ValueError(f'perception must be one of {PERCEPTIONS}, predictor one of {PREDICTORS}')
+        if self.association is not Association.IDS and self.perception != 'slam':
+            raise ValueError('a sensor without ids needs the slam perception (ground truth knows every id)')
 
 
 @dataclass(frozen=True)
@@ -268,9 +276,11 @@ def run_episode(
     tracks: dict[int, deque] = {}
     robot_track: deque = deque(maxlen=HISTORY_LENGTH)
     scenario = generate_scenario(seed, config.scenario, config.pedestrians)
-    sim = Simulation(scenario, SimulationConfig(max_duration=config.max_duration))
+    sensors = SensorConfig(association=config.association)
+    sim = Simulation(scenario, SimulationConfig(max_duration=config.max_duration, sensors=sensors))
     planner = MpcPlanner(config.planner)
     slam = DynamicSlam(config.backend, scenario.robot_start) if config.perception == 'slam' else None
+    tracker = SweepTracker() if config.association is Association.NONE else None
     dt = sim.tick_period_ns * 1e-9
     observation, odometry = sim.observe(), None
     command = (0.0, 0.0)
@@ -299,7 +309,8 @@ def run_episode(
                     odometry.speed, odometry.angular_speed, odometry.speed_std, odometry.angular_speed_std
                 )
             )
-            estimate = slam.update(StepInput(observation.time_ns, measured, detections_input(observation.detections)))
+            step_input = StepInput(observation.time_ns, measured, detections_input(observation.detections))
+            estimate = slam.update(step_input) if tracker is None else tracker.update(slam, step_input)
             pose, pedestrians = estimate.robot_pose, [p for p in estimate.pedestrians if p.detected]
         believed_at_goal |= bool(np.hypot(*(pose[:2] - scenario.robot_goal)) < sim.config.goal_radius)
         tracks = {p.pedestrian: tracks.get(p.pedestrian, deque(maxlen=HISTORY_LENGTH)) for p in pedestrians}

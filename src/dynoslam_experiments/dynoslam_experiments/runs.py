@@ -152,10 +152,12 @@ class ClosedLoopExperiment:
     workers: int = 1
     landmarks: int | None = None  # static posts; None: the scenario's default (8), 0: none
     command_delay_ticks: int = 1  # ticks between the state a command is planned from and its effect (the graph's)
+    association: str = 'ids'  # ids: the sensor's; none: no ids, the backend associates (slam perception only)
 
 
 def run_closed_loop(experiment: ClosedLoopExperiment) -> tuple[list[ClosedLoopEpisode], ClosedLoopRun]:
     """Per-episode outcomes and their summary."""
+    from dynoslam_common.agent_ids import Association
     from dynoslam_experiments.closed_loop import ClosedLoopConfig, run_episode, summarize
     from dynoslam_experiments.run_results import ClosedLoopRun
     from dynoslam_planner.mpc import PlannerConfig
@@ -169,6 +171,7 @@ def run_closed_loop(experiment: ClosedLoopExperiment) -> tuple[list[ClosedLoopEp
         scenario=scenario_config(experiment.landmarks, family=experiment.scenario, reaction=experiment.reaction),
         command_delay_ticks=experiment.command_delay_ticks,
         pedestrians=experiment.pedestrians,
+        association=Association(experiment.association),
     )
     make_forecaster = None
     if learned:
@@ -178,6 +181,7 @@ def run_closed_loop(experiment: ClosedLoopExperiment) -> tuple[list[ClosedLoopEp
     seeds = list(range(experiment.seed, experiment.seed + experiment.episodes))
     episode = partial(run_episode, config=config, make_forecaster=make_forecaster)
     label = f'closed-loop {experiment.predictor} {experiment.perception} {experiment.scenario}/{experiment.reaction}'
+    label += ' (no ids)' if config.association is Association.NONE else ''
     results = map_with_progress(episode, seeds, experiment.workers, label)
     return results, ClosedLoopRun(experiment, planner.confidence, (seeds[0], seeds[-1]), summarize(results),
                                   Machine.here())

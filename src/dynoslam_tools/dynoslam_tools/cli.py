@@ -343,11 +343,13 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     """Simulator, perception, forecasts and MPC in closed loop over seeded episodes, in-process."""
     from dynoslam_experiments.runs import ClosedLoopExperiment, run_closed_loop
 
+    if args.association == 'none' and args.perception != 'slam':
+        raise UsageError('--association none needs --perception slam (ground truth knows every id)')
     experiment = ClosedLoopExperiment(
         perception=args.perception, predictor=args.predictor, episodes=args.episodes, seed=args.seed,
         confidence=args.confidence, mean_only=args.mean_only, workers=args.workers,
         scenario=ScenarioFamily(args.scenario), reaction=Reaction(args.reaction), pedestrians=args.pedestrians,
-        landmarks=args.landmarks, command_delay_ticks=args.command_delay_ticks,
+        landmarks=args.landmarks, command_delay_ticks=args.command_delay_ticks, association=args.association,
     )
     from dynoslam_common.records import to_json
 
@@ -362,7 +364,8 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
         settings = _run_settings(run) | {k: v for k, v in to_json(run.summary).items() if not isinstance(v, dict)}
         forecasts = f'{args.predictor} forecasts' + (' (means only)' if args.mean_only else '')
         crowd = f'{args.scenario} scenario, {args.pedestrians or "1-15"} {args.reaction} pedestrians'
-        _write_report(args.write, f'Closed loop: {args.perception} perception, {forecasts}, {crowd}, '
+        perception = args.perception + (' (sensor without ids)' if args.association == 'none' else '')
+        _write_report(args.write, f'Closed loop: {perception} perception, {forecasts}, {crowd}, '
                       f'{args.episodes} episodes from seed {args.seed}', settings, table)
     if args.json:
         _emit(to_json(run), True)
@@ -545,6 +548,8 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
                         help='ticks between the state a command is planned from and its effect (default 1: the '
                         'node graph\'s, measured; 0: the idealised loop)')
     closed.add_argument('--landmarks', type=non_negative_int, help="static posts (default the scenario's 8; 0: none)")
+    closed.add_argument('--association', choices=['ids', 'none'], default='ids',
+                        help='none: detections without ids, associated by the backend (slam perception only)')
     _report_options(closed)
 
     evaluate = command('evaluate', cmd_evaluate, 'evaluate the backend on seeded simulated episodes')
