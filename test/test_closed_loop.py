@@ -157,3 +157,28 @@ def test_a_command_delay_holds_each_command_back_by_its_ticks() -> None:
         moves[delay] = np.linalg.norm(np.diff(path[:3], axis=0), axis=1)
     assert moves[0][0] > 0.0 and moves[1][0] == 0.0  # the delayed loop stands still for its first tick
     assert moves[1][1] > 0.0
+
+
+def test_slam_perception_without_ids_plans_around_the_backends_tracks_and_posts(monkeypatch) -> None:
+    """association none: the sensor gives no ids, the backend's SweepTracker associates; the planner gets its
+    track ids (from TRACK_ID_BASE) and the posts it found (from LANDMARK_ID_BASE), and the robot gets home."""
+    from dynoslam_common.agent_ids import LANDMARK_ID_BASE, TRACK_ID_BASE, Association
+    from dynoslam_planner.mpc import MpcPlanner
+
+    seen: list[list[int]] = []
+    plan = MpcPlanner.plan
+
+    def recording_plan(self, pose, goal, obstacles, command):
+        seen.append([o.pedestrian for o in obstacles])
+        return plan(self, pose, goal, obstacles, command)
+
+    monkeypatch.setattr(MpcPlanner, 'plan', recording_plan)
+    config = ClosedLoopConfig(perception='slam', predictor='cvm', association=Association.NONE, max_duration=8.0)
+    result = run_episode(SEED, config)
+    assert result.success and not result.collision
+    ids = {i for tick in seen for i in tick}
+    assert {i for i in ids if i < LANDMARK_ID_BASE} and all(i >= TRACK_ID_BASE for i in ids)
+    posts = [[i for i in tick if i >= LANDMARK_ID_BASE] for tick in seen]
+    assert not posts[0] and len(posts[-1]) >= 4  # none at the start, found within the first second
+    with pytest.raises(ValueError, match='needs the slam perception'):
+        ClosedLoopConfig(perception='ground_truth', association=Association.NONE)

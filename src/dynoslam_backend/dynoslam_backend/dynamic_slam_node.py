@@ -3,6 +3,11 @@
 Pairing odometry with detections and the handling of bad stamps (late, repeated, zero, off the timeline; a
 confirmed jump that starts a new timeline at ``initial_pose``) and the cap of ``max_detections`` per sweep are
 the core's :mod:`dynoslam_backend.pairing`; this node converts the messages and keeps the steady clock.
+With ``association: none`` the detections' ids are ignored and every sweep is associated by the core's
+:class:`~dynoslam_backend.tracking.SweepTracker` (the evaluation's and the closed loop's code path): the
+published pedestrians carry its track ids (from ``TRACK_ID_BASE``), the posts it finds go on ``slam/landmarks``
+with landmark ids (from ``LANDMARK_ID_BASE``). With ``ids``, a sweep whose detections all carry id 0 (a
+sensor without ids) is warned about, throttled.
 Warnings are throttled per cause (:class:`dynoslam_common.throttle.CauseThrottle`), each counting the ones it
 hid. An unexpected failure of the core restarts the graph at the last good pose, logged in one line; nothing
 non-finite is published. Steps stop as soon as the context shuts down, so SIGINT/SIGTERM end the node within
@@ -34,11 +39,13 @@ from dynoslam_backend.inputs import StepInput
 from dynoslam_backend.pairing import Dropped, PairingConfig, StepPairing, Timeline
 from dynoslam_backend.priors import PriorConfig, TrackHistories, track_histories, velocity_priors
 from dynoslam_backend.slam import DynamicSlam, PedestrianEstimate, StepEstimate
+from dynoslam_backend.tracking import SweepTracker
+from dynoslam_common.agent_ids import Association
 from dynoslam_common.forecasts import PedestrianForecast
 from dynoslam_common.models import ModelName
 from dynoslam_common.node_runner import run_node
 from dynoslam_common.outbox import Outbox
-from dynoslam_common.parameters import declare_defaults
+from dynoslam_common.parameters import check_choice, declare_defaults
 from dynoslam_common.prediction_messages import prediction_markers, predictions_message
 from dynoslam_common.qos import STEP_QOS, AnyPublisherSubscription, reliable
 from dynoslam_common.readiness_hook import announce_when_matched
@@ -124,6 +131,8 @@ class DynamicSlamNode(Node):
             )
         self.initial_pose = tuple(float(v) for v in p['initial_pose'])
         self.core = DynamicSlam(backend_config(p), self.initial_pose)
+        self.association = Association(check_choice('dynamic_slam', 'association', p['association']))
+        self.tracker = SweepTracker() if self.association is Association.NONE else None  # resets with the core
         self.last_good_pose = self.initial_pose  # of the last published estimate
         self.pairing = StepPairing(
             PairingConfig(
@@ -164,7 +173,8 @@ class DynamicSlamNode(Node):
         self.create_timer(CHECK_PERIOD_S, self.on_check, clock=Clock(clock_type=ClockType.STEADY_TIME))
         announce_when_matched(self, inputs, f'motion prior {p["motion_prior"]}')  # the launcher's start signal
         self.get_logger().info(
-            f'initial pose {self.initial_pose}, motion prior {p["motion_prior"]}, window {p["window_steps"]} steps'
+            f'initial pose {self.initial_pose}, motion prior {p["motion_prior"]}, window {p["window_steps"]} steps, '
+            f'association: {self.association.value}'
         )
 
     def warn(self, text: str, cause: object = None) -> None:
@@ -216,8 +226,14 @@ class DynamicSlamNode(Node):
     def run_step(self, step_input: StepInput, priors: dict[int, VelocityPrior]) -> None:
         """One core update and its outputs; a failure or a non-finite estimate restarts the graph, the node goes on."""
         previous_ns = self.core.time_ns
+        ids = step_input.detections.ids
+        if self.tracker is None and len(ids) > 1 and not ids.any():
+            self.warn('detections without ids (all 0): only one kept per sweep; set dynamic_slam.association:=none')
         try:
-            estimate = self.core.update(step_input, priors)
+            if self.tracker is None:
+                estimate = self.core.update(step_input, priors)
+            else:
+                estimate = self.tracker.update(self.core, step_input, priors)
         except Exception as error:  # the node must survive any failure of the core
             self.restart_core(f'step at {step_input.time_ns * 1e-9:.3f} s failed ({one_line(error)})')
             return

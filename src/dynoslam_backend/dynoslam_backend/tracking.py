@@ -16,7 +16,9 @@ The evaluation (``dynoslam evaluate --association none``), the closed loop (``dy
 
 The associator's sweep index is the SLAM's step: both start at the first update and advance once per update.
 When the SLAM starts over (``reset`` after a time jump or a failure: no step yet), the association starts over
-with it, at the SLAM's new initial pose; tracks of the old timeline would be matched at a pose of another one.
+with it, at the SLAM's new initial pose (tracks of the old timeline would be matched at a pose of another one),
+numbering on from the last ids it gave: a track id is never reused in the life of a tracker, so a subscriber
+keeping histories by id (the predictor) cannot join two pedestrians.
 A sweep's implausible detections (the ranges and sigmas ``DetectionsInput.valid`` refuses) are dropped before
 the association, with the reason in the estimate's ``problems``: the association's filters must never see them
 (a sigma of 1e-300 overflows their information). Ids are not checked: without ids every detection has id 0.
@@ -43,6 +45,7 @@ class SweepTracker:
         self.associator = Associator(self.config)
         self.last: StepEstimate | None = None  # the SLAM's estimate of the last sweep this tracker labelled
         self.last_association: SweepAssociation | None = None
+        self._next_ids = (self.config.track_id_base, self.config.landmark_id_base)  # after every id given so far
 
     def update(
         self,
@@ -55,8 +58,10 @@ class SweepTracker:
         Raises ValueError, before associating anything, if the stamp does not follow the SLAM's last step (as
         ``DynamicSlam.update`` would), or if the SLAM took a step this tracker did not label.
         """
-        if slam.time_ns is None:  # a fresh SLAM (first sweep, or reset): a fresh association
-            self.associator, self.last = Associator(self.config), None
+        if slam.time_ns is None:  # the first sweep, or the SLAM was reset: a fresh association, ids going on
+            if self.last_association is not None:
+                self.associator = Associator(self._numbering_on())
+            self.last = None
         elif step_input.time_ns <= slam.time_ns:
             raise ValueError(f'stamp {step_input.time_ns} ns does not follow the last step ({slam.time_ns} ns)')
         elif self.last is None or not self.last.step == self.associator.sweep == slam.step:
@@ -74,11 +79,27 @@ class SweepTracker:
                 dt,
             )
         association = self.associator.associate(detections, pose, covariance, dt)
+        self._count_ids(association)
         slam.add_landmark_history(association.landmark_history)
         estimate = slam.update(replace(step_input, detections=association.detections), velocity_priors)
         estimate.problems[:0] = problems
         self.last, self.last_association = estimate, association
         return estimate
+
+    def _count_ids(self, association: SweepAssociation) -> None:
+        given = [*association.births, *association.promoted.values(), *association.detections.ids.tolist()]
+        landmark_base = self.config.landmark_id_base
+        tracks = [i for i in given if i < landmark_base]
+        landmarks = [i for i in given if i >= landmark_base]
+        self._next_ids = (
+            max([self._next_ids[0], *(i + 1 for i in tracks)]),
+            max([self._next_ids[1], *(i + 1 for i in landmarks)]),
+        )
+
+    def _numbering_on(self) -> AssociationConfig:
+        """The configuration with its id bases after every track and landmark id given so far."""
+        track_base, landmark_base = self._next_ids
+        return replace(self.config, track_id_base=track_base, landmark_id_base=landmark_base)
 
     @property
     def moving(self) -> set[int]:

@@ -11,6 +11,8 @@ from typing import Any
 import yaml
 from rclpy.node import Node
 
+from dynoslam_common.agent_ids import Association
+
 
 def defaults_path(package: str, node_name: str) -> Path:
     """The YAML file of defaults of ``node_name``, shipped inside ``package`` as ``config/<node>.yaml``."""
@@ -37,6 +39,10 @@ NODE_PACKAGES = {  # node name -> the package shipping its config/<node>.yaml of
     'mpc_planner': 'dynoslam_planner',
 }
 COMMON_PARAMETERS = {'use_sim_time': False}  # declared by every rclpy node
+CHOICES: dict[tuple[str, str], tuple[str, ...]] = {  # (node, parameter) -> the values a string parameter takes
+    ('hsfm_sim', 'association'): tuple(Association),
+    ('dynamic_slam', 'association'): tuple(Association),
+}
 
 
 class ParameterError(ValueError):
@@ -79,12 +85,21 @@ def _typed(node: str, name: str, default: Any, value: Any) -> Any:
     return value
 
 
+def check_choice(node: str, name: str, value: Any) -> Any:
+    """``value`` if ``CHOICES`` allows it for the parameter (any value of a parameter without choices), else
+    ParameterError; the launcher checks overrides with it, and the nodes their parameters."""
+    choices = CHOICES.get((node, name))
+    if choices is not None and value not in choices:
+        raise ParameterError(f'{node}.{name}: {value!r} is not one of {", ".join(choices)}')
+    return value
+
+
 def check_override(node: str, name: str, text: str) -> Any:
     """The value of ``-p node.name:=text`` in the type of the node's default, or ParameterError.
 
     Checked against the node's YAML defaults before anything starts: the name (a typo is an error with the
     closest name), the type (parsed as YAML like ROS does, ints accepted for floats), integers not below
-    ``min(default, 0)``, finite floats, probabilities in [0, 1].
+    ``min(default, 0)``, finite floats, probabilities in [0, 1], the ``CHOICES`` of a string.
     """
     if node not in NODE_PACKAGES:
         raise ParameterError(f'unknown node {node!r}{_did_you_mean(node, list(NODE_PACKAGES))}')
@@ -97,4 +112,4 @@ def check_override(node: str, name: str, text: str) -> Any:
         value = text
     if isinstance(defaults[name], str) and not isinstance(value, str):
         value = text  # a string parameter takes the text as written
-    return _typed(node, name, defaults[name], value)
+    return check_choice(node, name, _typed(node, name, defaults[name], value))

@@ -12,8 +12,9 @@ from rclpy.publisher import Publisher
 from rosgraph_msgs.msg import Clock
 from visualization_msgs.msg import MarkerArray
 
+from dynoslam_common.agent_ids import Association
 from dynoslam_common.node_runner import EpisodeNode, run_node, unacknowledged
-from dynoslam_common.parameters import declare_defaults
+from dynoslam_common.parameters import check_choice, declare_defaults
 from dynoslam_common.qos import SENSOR_QOS, STEP_QOS
 from dynoslam_common.readiness import START_SIGNAL, announce_ready
 from dynoslam_common.subscribers import SubscriberWait
@@ -48,6 +49,7 @@ def simulation_config(p: dict[str, Any]) -> SimulationConfig:
             bearing_std=p['bearing_std'],
             miss_probability=p['miss_probability'],
             clutter_rate=p['clutter_rate'],
+            association=Association(check_choice('hsfm_sim', 'association', p['association'])),
         ),
     )
 
@@ -85,7 +87,7 @@ class HsfmSimNode(EpisodeNode):
         self.get_logger().info(
             f'seed {p["seed"]}: {self.scenario.num_pedestrians} pedestrians, robot {self.scenario.robot_start} '
             f'-> goal {self.scenario.robot_goal}, tick {self.sim.tick_period_ns * 1e-9:.3f} s, '
-            f'real-time factor {p["real_time_factor"]}'
+            f'real-time factor {p["real_time_factor"]}, detections with ids: {p["association"] == Association.IDS}'
         )
 
     def on_cmd_vel(self, message: Twist) -> None:

@@ -112,6 +112,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         'start_after_subscribers': recorders,  # every topic
         'start_after_sensor_subscribers': recorders + backends,  # odom and detections
         'wait_for_start': True,  # the clock starts when every node is ready (the launcher's start signal)
+        'association': args.association,
     }
     sim_parameters.update(overrides.pop('hsfm_sim', {}))
     if str(sim_parameters['wait_for_start']).lower() != 'true':
@@ -162,6 +163,7 @@ def _graph_specs(
         'publish_after_subscribers': recorders + int(not args.no_predictor),  # the predictor reads both outputs
         'publish_timeout': args.ready_timeout,  # the subscribers are there before the clock starts, never sooner
         'publish_predictions': args.no_predictor,  # else motion_predictor publishes the forecasts
+        'association': args.association,  # the sensor's ids, or the backend's own association
         **overrides.pop('dynamic_slam', {}),
     }
     specs = [
@@ -447,6 +449,10 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     launch.add_argument(
         '--no-predictor', action='store_true', help='run without motion_predictor (the backend publishes CVM forecasts)'
     )
+    launch.add_argument('--association', choices=['ids', 'none'], default='ids',
+                        help='none: the simulator gives no ids and dynamic_slam associates the detections itself '
+                        '(published ids are its track ids); the same as -p hsfm_sim.association:=none '
+                        '-p dynamic_slam.association:=none')
     launch.add_argument('--model', choices=['cvm', 'mlp', 'gat', 'gat_stochastic'], default='gat_stochastic',
                         help="motion_predictor's model (default gat_stochastic, shipped weights)")
     launch.add_argument('--bag-dir', type=Path, default=DEFAULT_BAG_DIR, help='where bags go (default bags/)')

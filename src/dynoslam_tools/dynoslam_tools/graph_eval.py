@@ -56,6 +56,9 @@ def add_graph_eval_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f'first seed (default {HELD_OUT_FIRST_SEED}: held out from every shipped model)')
     parser.add_argument('--model', choices=MODELS, default='gat_stochastic', help="motion_predictor's model")
     parser.add_argument('--rate', type=float, default=1.0, help='real-time factor of the simulation (default 1)')
+    parser.add_argument('--association', choices=['ids', 'none'], default='ids',
+                        help="none: a sensor without ids, the backend associates (the launch's and the in-process "
+                        "loop's; scored from ground truth, which needs no estimated id)")
     parser.add_argument('--out', type=Path, help='keep bags and logs here (default: a temporary directory)')
     parser.add_argument('-p', '--param', action='append', default=[], metavar='NODE.PARAM:=VALUE',
                         help='node parameter override passed to every launch (the in-process loop ignores them)')
@@ -121,8 +124,9 @@ def launch_command(seed: int, args: argparse.Namespace, directory: Path) -> list
     """The ``dynoslam launch`` of one episode: recorded, bag and logs under ``directory``."""
     return [
         sys.executable, '-m', 'dynoslam_tools.cli', 'launch', '--seed', str(seed), '--record', '--rate',
-        str(args.rate), '--model', args.model, '--bag-dir', str(directory / 'bags'), '--log-dir',
-        str(directory / 'logs'), '--name', f'seed{seed}', '--json', *(a for item in args.param for a in ('-p', item)),
+        str(args.rate), '--model', args.model, '--association', args.association, '--bag-dir', str(directory / 'bags'),
+        '--log-dir', str(directory / 'logs'), '--name', f'seed{seed}', '--json',
+        *(a for item in args.param for a in ('-p', item)),
     ]
 
 
@@ -177,7 +181,9 @@ def run_graph_episode(seed: int, args: argparse.Namespace, directory: Path) -> G
 
 def _in_process(args: argparse.Namespace) -> dict[str, Any]:
     """The in-process closed loop on the same seeds: SLAM perception, the same model."""
-    experiment = ClosedLoopExperiment(perception='slam', predictor=args.model, episodes=args.episodes, seed=args.seed)
+    experiment = ClosedLoopExperiment(
+        perception='slam', predictor=args.model, episodes=args.episodes, seed=args.seed, association=args.association
+    )
     _, run = run_closed_loop(experiment)
     return in_process_row(run.summary)
 
@@ -213,7 +219,7 @@ def run_graph_eval(args: argparse.Namespace) -> dict[str, Any]:
         _write_page(args, table, verdicts, rows)
     result: dict[str, Any] = {
         'episodes': args.episodes, 'seeds': [args.seed, args.seed + args.episodes - 1], 'model': args.model,
-        'rate': args.rate, 'bags': str(args.out / 'bags') if args.out else None,
+        'rate': args.rate, 'association': args.association, 'bags': str(args.out / 'bags') if args.out else None,
         'goals': {check.name: check.verdict.value for check in checks},
     }
     full = {**result, 'graph': graph, 'in_process': in_process, 'per_episode': rows, **machine()}
@@ -254,7 +260,7 @@ def _write_page(args: argparse.Namespace, table: str, verdicts: str, rows: list[
         lines.append('| ' + ' | '.join(cells) + ' |')
     settings = '\n'.join(f'| {k} | {v} |' for k, v in {
         'model': args.model, 'rate': args.rate, 'seeds': f'{args.seed}..{args.seed + args.episodes - 1}',
-        'overrides': ' '.join(args.param) or 'none', **machine(),
+        'association': args.association, 'overrides': ' '.join(args.param) or 'none', **machine(),
     }.items())
     command = ' '.join(['dynoslam', *_without_out(sys.argv[1:])])
     args.page.parent.mkdir(parents=True, exist_ok=True)

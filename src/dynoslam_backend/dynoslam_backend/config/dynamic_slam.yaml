@@ -8,6 +8,7 @@ dynamic_slam:
     huber_k: 0.0                     # > 0: Huber-robust detections with this threshold [sigmas]
     max_missed_steps: 5              # track a pedestrian through this many missed detections
     landmark_ids: [500000, 1000000]  # [low, high): detection ids of static landmarks (the sim's posts); [0, 0]: none
+    association: ids                 # ids: the detections' own | none: ids ignored, each sweep associated here (tracks from 100000, posts from 500000)
     initial_pose: [0.0, 0.0, 0.0]    # [m, m, rad] robot pose of the first step in map (the launcher sets the sim's)
     initial_pose_std: [0.001, 0.001, 0.001]  # x, y [m], theta [rad]
     fallback_odom_speed_std: 0.05    # [m/s] sigma of v when the odometry's twist covariance[0] is 0

@@ -28,3 +28,4 @@ hsfm_sim:
     bearing_std: 0.02            # [rad]
     miss_probability: 0.0
     clutter_rate: 0.0            # mean false detections per sweep
+    association: ids             # ids: every detection carries its agent's id | none: all ids 0 (dynamic_slam.association: none)
