@@ -20,6 +20,7 @@ from dynoslam_backend.forecast import cvm_forecast
 from dynoslam_backend.graph import BackendConfig
 from dynoslam_backend.inputs import StepInput
 from dynoslam_backend.slam import DynamicSlam, PedestrianEstimate, StepEstimate
+from dynoslam_backend.tracking import SweepTracker
 from dynoslam_common.parameters import load_defaults
 from dynoslam_common.qos import SENSOR_QOS
 from dynoslam_common.ros_time import from_stamp
@@ -70,6 +71,7 @@ class ReferenceCore:
     def __init__(self, parameters: dict[str, object]) -> None:
         self.parameters = parameters
         self.core = DynamicSlam(backend_config(parameters), tuple(parameters['initial_pose']))
+        self.tracker = SweepTracker() if parameters['association'] == 'none' else None  # the node's own association
 
     def step(
         self, detections: RangeBearingArray, odometry: Odometry | None, priors: dict | None = None
@@ -84,7 +86,10 @@ class ReferenceCore:
         step_input = StepInput(
             from_stamp(detections.header.stamp), odometry_input, messages.detections_input(detections)
         )
-        estimate = self.core.update(step_input, priors)
+        if self.tracker is None:
+            estimate = self.core.update(step_input, priors)
+        else:
+            estimate = self.tracker.update(self.core, step_input, priors)
         return estimate, messages.confirmed_pedestrians(estimate, self.core.builder.tracks, p['min_track_detections'])
 
 

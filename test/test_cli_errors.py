@@ -23,6 +23,8 @@ BAD_COMMANDS = {
     ('evaluate', '--episodes', '0'): '0 is not >= 1',
     ('evaluate', '--miss-probability', '1.5'): 'not a probability',
     ('closed-loop', '--confidence', '1.5'): '1.5 is not a probability in (0, 1)',
+    ('closed-loop', '--perception', 'ground_truth', '--association', 'none'): 'needs --perception slam',
+    ('launch', '-p', 'dynamic_slam.association:=nope'): "'nope' is not one of ids, none",
     ('bench', 'backend', '--steps', '-2'): '-2 is not >= 1',
     ('bag', 'repair', 'no/such/bag'): 'no such bag directory',
     ('record', '-o', 'bags/sample'): 'exists already',
