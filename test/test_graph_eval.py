@@ -173,3 +173,24 @@ def test_episode_spec_takes_goal_and_radius_from_the_scenario_and_the_simulator_
     assert spec.goal_radius == load_defaults('dynoslam_sim', 'hsfm_sim')['goal_radius']
     assert spec.fresh_bound == load_defaults('dynoslam_planner', 'mpc_planner')['max_forecast_age']
     assert episode_spec(6001, {'hsfm_sim': {'goal_radius': '0.5'}}).goal_radius == 0.5
+
+
+def test_scoring_needs_no_estimated_id_so_track_ids_score_the_same(bags) -> None:
+    """With ``association: none`` the estimates carry the backend's track ids: the outcome, distances and
+    planner view come from ground truth, the goal and the planner's ticks alone, never from an estimate's id."""
+    from dataclasses import replace
+
+    from dynoslam_common.agent_ids import TRACK_ID_BASE
+
+    bag = read_bag(bags[True])
+    frames = len(bag.pedestrian_estimate_times)
+    estimated = np.full((frames, len(bag.pedestrian_ids) + 1, 2), np.nan)
+    estimated[:, -1] = 1.0  # one pedestrian seen by the backend under its track id only
+    relabelled = replace(
+        bag,
+        pedestrian_ids=np.r_[bag.pedestrian_ids, TRACK_ID_BASE],
+        pedestrians_true=np.concatenate((bag.pedestrians_true, np.full((len(bag.truth_times), 1, 2), np.nan)), 1),
+        pedestrians_estimated=estimated,
+    )
+    by_id, by_track = score_episode(bag, SPEC), score_episode(relabelled, SPEC)
+    assert by_track.as_row() == by_id.as_row()
