@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from cli_process import CliProcess
@@ -19,8 +20,12 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Int64
+from test_backend_node import Probe, make_backend
 
+from dynoslam_common.agent_ids import LANDMARK_ID_BASE
 from dynoslam_common.ros_time import from_stamp
+from dynoslam_msgs.msg import AgentStateArray
+from dynoslam_sim.scenario import generate_scenario
 from dynoslam_tools.bag import BagError, CrashSafeWriter, check_bag, incomplete, message_class, repair_bag
 
 SAMPLE_BAG = REPO / 'bags' / 'sample'
@@ -78,12 +83,59 @@ def sample_topics() -> dict[str, type]:
 
 def test_sample_bag_is_small_and_complete() -> None:
     size = sum(f.stat().st_size for f in SAMPLE_BAG.iterdir())
-    assert size < 3 * 1024 * 1024
+    assert size < 1024 * 1024
     recorded = bag_messages(SAMPLE_BAG)
-    assert set(recorded) == {'/clock', '/odom', '/detections', '/ground_truth', '/sim/markers'}
     stamps = [from_stamp(m.header.stamp) for m in recorded['/ground_truth']]
     assert stamps == [k * 100_000_000 for k in range(len(stamps))]  # exact 0.1 s grid from t = 0
-    assert len(recorded['/odom']) == len(stamps) - 1 >= 40
+    assert len(recorded['/odom']) == len(stamps) - 1 >= 20
+
+
+SAMPLE_SEED = 1  # bags/README.md: the command that recorded the sample
+SAMPLE_TOPICS = {  # the default graph's: simulator, backend, predictor, planner
+    '/clock', '/odom', '/detections', '/ground_truth', '/sim/markers', '/slam/robot_pose', '/slam/pedestrians',
+    '/slam/landmarks', '/slam/landmarks/markers', '/predictions', '/predictions/markers', '/cmd_vel',
+    '/planner/status',
+}
+POST_TOLERANCE_M = 0.1  # a post's estimate from the sample's 3 s, seen from up to 10 m
+
+
+def assert_near_the_true_posts(landmarks: AgentStateArray) -> None:
+    """Every post of the sample's scenario, under its detection id (500000 + index), within POST_TOLERANCE_M."""
+    posts = generate_scenario(SAMPLE_SEED).landmarks
+    assert [a.id for a in landmarks.agents] == [LANDMARK_ID_BASE + k for k in range(len(posts))]
+    estimated = np.array([[a.position.x, a.position.y] for a in landmarks.agents])
+    assert np.hypot(*(estimated - posts).T).max() < POST_TOLERANCE_M
+
+
+def test_sample_bag_holds_the_default_graph_with_the_posts_on_slam_landmarks() -> None:
+    recorded = bag_messages(SAMPLE_BAG)
+    assert set(recorded) == SAMPLE_TOPICS
+    stamps = [from_stamp(m.header.stamp) for m in recorded['/detections']]
+    assert [from_stamp(m.header.stamp) for m in recorded['/slam/landmarks']] == stamps  # a map per step
+    assert sum(d.id >= LANDMARK_ID_BASE for d in recorded['/detections'][0].detections) == 8  # posts on
+    assert_near_the_true_posts(recorded['/slam/landmarks'][-1])
+
+
+def test_the_replayed_sample_bag_gives_the_backend_the_true_posts(ros_context, ros_env, spin_until) -> None:
+    """The sample's sensing replayed into a fresh dynamic_slam: its slam/landmarks are the true posts."""
+    recorded = bag_messages(SAMPLE_BAG)
+    start = generate_scenario(SAMPLE_SEED).robot_start
+    backend = make_backend(ros_context, initial_pose=list(start))
+    probe, clock = Probe(ros_context), Listener(ros_context, {'/clock': Clock})
+    outputs = (*backend.output_publishers(), *backend.landmarks_pubs)
+    assert spin_until([backend, probe, clock], lambda: all(p.get_subscription_count() for p in outputs))
+    player = CliProcess(
+        ['replay', str(SAMPLE_BAG), '--rate', '5', '--topics', 'clock', 'odom', 'detections',
+         '--wait-for-subscribers', '1'],
+        ros_env,
+    )
+    sweeps = len(recorded['/detections'])
+    assert spin_until([], lambda: len(probe.landmarks) == sweeps, 60.0), (len(probe.landmarks), player.output())
+    assert player.finish() == 0, player.output()
+    assert_near_the_true_posts(probe.landmarks[-1])
+    replayed = [[a.position.x, a.position.y] for a in probe.landmarks[-1].agents]
+    original = [[a.position.x, a.position.y] for a in recorded['/slam/landmarks'][-1].agents]
+    np.testing.assert_allclose(replayed, original, rtol=0, atol=1e-6)  # the recorded graph's backend, step for step
 
 
 def test_replay_republishes_the_sample_bag(ros_context, ros_env, spin_until) -> None:

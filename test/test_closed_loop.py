@@ -182,3 +182,19 @@ def test_slam_perception_without_ids_plans_around_the_backends_tracks_and_posts(
     assert not posts[0] and len(posts[-1]) >= 4  # none at the start, found within the first second
     with pytest.raises(ValueError, match='needs the slam perception'):
         ClosedLoopConfig(perception='ground_truth', association=Association.NONE)
+
+
+def test_success_gap_pairs_the_seeds_and_its_verdict_follows_the_numbers() -> None:
+    from dynoslam_experiments.closed_loop import GapVerdict, success_gap
+
+    reference = dict.fromkeys(range(100), True) | {92: False}
+    one_worse = reference | {87: False}  # one more failure in 100: -1 point, interval about [-3, 1] points
+    gap = success_gap(one_worse, reference)
+    assert gap.difference.mean == pytest.approx(-0.01) and gap.difference.low < -0.01 < 0.0 < gap.difference.high
+    assert (gap.seeds, gap.only_reference, gap.only_perception) == (100, [87], [])
+    assert gap.verdict is GapVerdict.MET
+    assert success_gap(one_worse | {3: False}, reference).verdict is GapVerdict.NOT_MET  # -2 points
+    assert success_gap(reference, reference).verdict is GapVerdict.ESTABLISHED  # identical: [0, 0]
+    assert success_gap(one_worse, reference, within=0.05).verdict is GapVerdict.ESTABLISHED
+    with pytest.raises(ValueError, match='no seed in common'):
+        success_gap({1: True}, {2: True})

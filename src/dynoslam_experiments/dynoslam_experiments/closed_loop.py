@@ -23,8 +23,9 @@ under 0.45 m is already a collision (radii 0.35 + 0.3 m), so the zones are measu
 
 from __future__ import annotations
 
+import enum
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -405,4 +406,57 @@ def summarize(results: list[ClosedLoopEpisode]) -> ClosedLoopSummary:
         personal_time=over(lambda r: r.personal_time),
         stalled_time=over(lambda r: r.stalled_time),
         timeout_seeds=[r.seed for r in results if r.timeout],
+    )
+
+
+SUCCESS_WITHIN = 0.01
+"""The goal of SLAM perception: a success rate at most 1 point below ground-truth perception's, same seeds."""
+
+
+class GapVerdict(enum.Enum):
+    """How a success-rate gap compares with the goal."""
+
+    ESTABLISHED = 'met, established'  # the whole 95 % interval of the difference within the goal
+    MET = 'met'  # the measured difference within the goal, its interval not
+    NOT_MET = 'not met'
+
+
+@dataclass(frozen=True)
+class SuccessGap:
+    """Success of a perception minus that of a reference on the same seeds, paired per seed."""
+
+    difference: MeanInterval  # mean of (success - reference success) per seed, Student-t 95 % interval
+    seeds: int
+    only_reference: list[int]  # seeds only the reference succeeded on
+    only_perception: list[int]  # seeds only the perception succeeded on
+    within: float = SUCCESS_WITHIN
+
+    @property
+    def verdict(self) -> GapVerdict:
+        if self.difference.low >= -self.within - 1e-12:
+            return GapVerdict.ESTABLISHED
+        return GapVerdict.MET if self.difference.mean >= -self.within - 1e-12 else GapVerdict.NOT_MET
+
+
+def success_by_seed(summary: ClosedLoopSummary, seeds: range) -> dict[int, bool]:
+    """Each seed's success from a summary of those seeds (its ``failed_seeds``)."""
+    failed = set(summary.failed_seeds)
+    return {seed: seed not in failed for seed in seeds}
+
+
+def success_gap(
+    perception: Mapping[int, bool], reference: Mapping[int, bool], within: float = SUCCESS_WITHIN
+) -> SuccessGap:
+    """The paired success difference over the seeds both ran (pairing removes the seeds' shared difficulty:
+    both fail the hard seeds, so the interval is much narrower than the two rates' intervals side by side)."""
+    seeds = sorted(perception.keys() & reference.keys())
+    if not seeds:
+        raise ValueError('no seed in common')
+    differences = [float(perception[s]) - float(reference[s]) for s in seeds]
+    return SuccessGap(
+        mean_interval(differences),
+        len(seeds),
+        [s for s in seeds if reference[s] and not perception[s]],
+        [s for s in seeds if perception[s] and not reference[s]],
+        within,
     )
