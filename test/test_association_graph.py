@@ -100,3 +100,17 @@ def test_launch_association_none_sets_both_nodes_and_an_override_wins(monkeypatc
     assert [c['hsfm_sim'].count('association:=none') for c in commands] == [1, 0, 0]
     assert [c['dynamic_slam'].count('association:=none') for c in commands] == [1, 1, 0]
     assert all(c['dynamic_slam'].count('association:=') == c['hsfm_sim'].count('association:=') == 1 for c in commands)
+
+
+def test_a_backend_left_at_ids_warns_about_a_sweep_without_ids(ros_context) -> None:
+    from dynoslam_backend.inputs import DetectionsInput, StepInput
+
+    backend = make_backend(ros_context)
+    warnings: list[str] = []
+    backend.warn = lambda text, cause=None: warnings.append(text)
+    zeros = DetectionsInput(np.zeros(3, dtype=np.int64), np.array([2.0, 3.0, 4.0]), np.zeros(3),
+                            np.full(3, 0.05), np.full(3, 0.02))
+    backend.run_step(StepInput(0, None, zeros), {})
+    assert any('dynamic_slam.association:=none' in w for w in warnings), warnings
+    assert backend.core.step == 0  # the step still ran (on the one detection left)
+    backend.destroy_node()
