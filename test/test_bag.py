@@ -100,11 +100,13 @@ POST_TOLERANCE_M = 0.1  # a post's estimate from the sample's 3 s, seen from up 
 
 
 def assert_near_the_true_posts(landmarks: AgentStateArray) -> None:
-    """Every post of the sample's scenario, under its detection id (500000 + index), within POST_TOLERANCE_M."""
+    """Each post in the message under its detection id (500000 + index) within POST_TOLERANCE_M of the true one;
+    at least the 7 posts within 10 m of the robot's start (the eighth is 10.2 m away)."""
     posts = generate_scenario(SAMPLE_SEED).landmarks
-    assert [a.id for a in landmarks.agents] == [LANDMARK_ID_BASE + k for k in range(len(posts))]
+    indices = [a.id - LANDMARK_ID_BASE for a in landmarks.agents]
+    assert len(indices) >= 7 and set(indices) <= set(range(len(posts)))
     estimated = np.array([[a.position.x, a.position.y] for a in landmarks.agents])
-    assert np.hypot(*(estimated - posts).T).max() < POST_TOLERANCE_M
+    assert np.hypot(*(estimated - posts[indices]).T).max() < POST_TOLERANCE_M
 
 
 def test_sample_bag_holds_the_default_graph_with_the_posts_on_slam_landmarks() -> None:
@@ -112,7 +114,7 @@ def test_sample_bag_holds_the_default_graph_with_the_posts_on_slam_landmarks() -
     assert set(recorded) == SAMPLE_TOPICS
     stamps = [from_stamp(m.header.stamp) for m in recorded['/detections']]
     assert [from_stamp(m.header.stamp) for m in recorded['/slam/landmarks']] == stamps  # a map per step
-    assert sum(d.id >= LANDMARK_ID_BASE for d in recorded['/detections'][0].detections) == 8  # posts on
+    assert sum(d.id >= LANDMARK_ID_BASE for d in recorded['/detections'][0].detections) == 7  # posts on
     assert_near_the_true_posts(recorded['/slam/landmarks'][-1])
 
 

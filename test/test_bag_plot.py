@@ -39,7 +39,7 @@ def test_sample_bag_gives_a_png_and_a_gif(tmp_path) -> None:
     assert gif.suffix == '.gif'
     assert_drawn(gif, 20_000)
     with Image.open(gif) as animation:
-        assert animation.n_frames == 9  # 51 ticks, every 6th (at most 10 frames)
+        assert animation.n_frames == 7  # 21 ticks, every 3rd (at most 10 frames)
         animation.seek(animation.n_frames - 1)
         last = np.asarray(animation.convert('RGB'), dtype=float)
     with Image.open(gif) as animation:

@@ -62,6 +62,7 @@ def test_replayed_bag_gives_estimates(reliability, ros_context, ros_env, tmp_pat
     bag = rewritten(tmp_path / 'bag', reliability)
     with AnyReader([bag]) as reader:
         offered = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+        sweeps = sum(c.msgcount for c in reader.connections if c.topic == '/detections')
     if reliability is None:
         assert all(profiles == [] for profiles in offered.values())
     else:
@@ -75,7 +76,7 @@ def test_replayed_bag_gives_estimates(reliability, ros_context, ros_env, tmp_pat
         assert spin_until([backend, probe], lambda: player.process.poll() is not None, 60.0), player.output()
         assert player.finish() == 0, player.output()
         assert 'starting without' not in player.output()  # the backend matched every topic
-        assert spin_until([], lambda: len(estimates) >= 40, 10.0), len(estimates)
+        assert sweeps >= 20 and spin_until([], lambda: len(estimates) == sweeps, 10.0), (len(estimates), sweeps)
         assert any(len(e.agents) > 0 for e in estimates)  # pedestrians estimated, not just empty steps
     finally:
         for node in (probe, backend):
