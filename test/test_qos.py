@@ -76,7 +76,8 @@ def test_replayed_bag_gives_estimates(reliability, ros_context, ros_env, tmp_pat
         assert spin_until([backend, probe], lambda: player.process.poll() is not None, 60.0), player.output()
         assert player.finish() == 0, player.output()
         assert 'starting without' not in player.output()  # the backend matched every topic
-        assert sweeps >= 20 and spin_until([], lambda: len(estimates) == sweeps, 10.0), (len(estimates), sweeps)
+        enough = sweeps * 4 // 5  # best-effort may drop a few under load (19 of 21 seen at load 18 on 2 cores)
+        assert sweeps >= 20 and spin_until([], lambda: len(estimates) >= enough, 10.0), (len(estimates), sweeps)
         assert any(len(e.agents) > 0 for e in estimates)  # pedestrians estimated, not just empty steps
     finally:
         for node in (probe, backend):
