@@ -157,3 +157,44 @@ def test_a_command_delay_holds_each_command_back_by_its_ticks() -> None:
         moves[delay] = np.linalg.norm(np.diff(path[:3], axis=0), axis=1)
     assert moves[0][0] > 0.0 and moves[1][0] == 0.0  # the delayed loop stands still for its first tick
     assert moves[1][1] > 0.0
+
+
+def test_slam_perception_without_ids_plans_around_the_backends_tracks_and_posts(monkeypatch) -> None:
+    """association none: the sensor gives no ids, the backend's SweepTracker associates; the planner gets its
+    track ids (from TRACK_ID_BASE) and the posts it found (from LANDMARK_ID_BASE), and the robot gets home."""
+    from dynoslam_common.agent_ids import LANDMARK_ID_BASE, TRACK_ID_BASE, Association
+    from dynoslam_planner.mpc import MpcPlanner
+
+    seen: list[list[int]] = []
+    plan = MpcPlanner.plan
+
+    def recording_plan(self, pose, goal, obstacles, command):
+        seen.append([o.pedestrian for o in obstacles])
+        return plan(self, pose, goal, obstacles, command)
+
+    monkeypatch.setattr(MpcPlanner, 'plan', recording_plan)
+    config = ClosedLoopConfig(perception='slam', predictor='cvm', association=Association.NONE, max_duration=8.0)
+    result = run_episode(SEED, config)
+    assert result.success and not result.collision
+    ids = {i for tick in seen for i in tick}
+    assert {i for i in ids if i < LANDMARK_ID_BASE} and all(i >= TRACK_ID_BASE for i in ids)
+    posts = [[i for i in tick if i >= LANDMARK_ID_BASE] for tick in seen]
+    assert not posts[0] and len(posts[-1]) >= 4  # none at the start, found within the first second
+    with pytest.raises(ValueError, match='needs the slam perception'):
+        ClosedLoopConfig(perception='ground_truth', association=Association.NONE)
+
+
+def test_success_gap_pairs_the_seeds_and_its_verdict_follows_the_numbers() -> None:
+    from dynoslam_experiments.closed_loop import GapVerdict, success_gap
+
+    reference = dict.fromkeys(range(100), True) | {92: False}
+    one_worse = reference | {87: False}  # one more failure in 100: -1 point, interval about [-3, 1] points
+    gap = success_gap(one_worse, reference)
+    assert gap.difference.mean == pytest.approx(-0.01) and gap.difference.low < -0.01 < 0.0 < gap.difference.high
+    assert (gap.seeds, gap.only_reference, gap.only_perception) == (100, [87], [])
+    assert gap.verdict is GapVerdict.MET
+    assert success_gap(one_worse | {3: False}, reference).verdict is GapVerdict.NOT_MET  # -2 points
+    assert success_gap(reference, reference).verdict is GapVerdict.ESTABLISHED  # identical: [0, 0]
+    assert success_gap(one_worse, reference, within=0.05).verdict is GapVerdict.ESTABLISHED
+    with pytest.raises(ValueError, match='no seed in common'):
+        success_gap({1: True}, {2: True})

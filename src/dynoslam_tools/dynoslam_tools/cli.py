@@ -112,6 +112,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
         'start_after_subscribers': recorders,  # every topic
         'start_after_sensor_subscribers': recorders + backends,  # odom and detections
         'wait_for_start': True,  # the clock starts when every node is ready (the launcher's start signal)
+        'association': args.association,
     }
     sim_parameters.update(overrides.pop('hsfm_sim', {}))
     if str(sim_parameters['wait_for_start']).lower() != 'true':
@@ -162,6 +163,7 @@ def _graph_specs(
         'publish_after_subscribers': recorders + int(not args.no_predictor),  # the predictor reads both outputs
         'publish_timeout': args.ready_timeout,  # the subscribers are there before the clock starts, never sooner
         'publish_predictions': args.no_predictor,  # else motion_predictor publishes the forecasts
+        'association': args.association,  # the sensor's ids, or the backend's own association
         **overrides.pop('dynamic_slam', {}),
     }
     specs = [
@@ -343,11 +345,13 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
     """Simulator, perception, forecasts and MPC in closed loop over seeded episodes, in-process."""
     from dynoslam_experiments.runs import ClosedLoopExperiment, run_closed_loop
 
+    if args.association == 'none' and args.perception != 'slam':
+        raise UsageError('--association none needs --perception slam (ground truth knows every id)')
     experiment = ClosedLoopExperiment(
         perception=args.perception, predictor=args.predictor, episodes=args.episodes, seed=args.seed,
         confidence=args.confidence, mean_only=args.mean_only, workers=args.workers,
         scenario=ScenarioFamily(args.scenario), reaction=Reaction(args.reaction), pedestrians=args.pedestrians,
-        landmarks=args.landmarks, command_delay_ticks=args.command_delay_ticks,
+        landmarks=args.landmarks, command_delay_ticks=args.command_delay_ticks, association=args.association,
     )
     from dynoslam_common.records import to_json
 
@@ -362,7 +366,8 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
         settings = _run_settings(run) | {k: v for k, v in to_json(run.summary).items() if not isinstance(v, dict)}
         forecasts = f'{args.predictor} forecasts' + (' (means only)' if args.mean_only else '')
         crowd = f'{args.scenario} scenario, {args.pedestrians or "1-15"} {args.reaction} pedestrians'
-        _write_report(args.write, f'Closed loop: {args.perception} perception, {forecasts}, {crowd}, '
+        perception = args.perception + (' (sensor without ids)' if args.association == 'none' else '')
+        _write_report(args.write, f'Closed loop: {perception} perception, {forecasts}, {crowd}, '
                       f'{args.episodes} episodes from seed {args.seed}', settings, table)
     if args.json:
         _emit(to_json(run), True)
@@ -444,6 +449,10 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     launch.add_argument(
         '--no-predictor', action='store_true', help='run without motion_predictor (the backend publishes CVM forecasts)'
     )
+    launch.add_argument('--association', choices=['ids', 'none'], default='ids',
+                        help='none: the simulator gives no ids and dynamic_slam associates the detections itself '
+                        '(published ids are its track ids); the same as -p hsfm_sim.association:=none '
+                        '-p dynamic_slam.association:=none')
     launch.add_argument('--model', choices=['cvm', 'mlp', 'gat', 'gat_stochastic'], default='gat_stochastic',
                         help="motion_predictor's model (default gat_stochastic, shipped weights)")
     launch.add_argument('--bag-dir', type=Path, default=DEFAULT_BAG_DIR, help='where bags go (default bags/)')
@@ -545,6 +554,8 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
                         help='ticks between the state a command is planned from and its effect (default 1: the '
                         'node graph\'s, measured; 0: the idealised loop)')
     closed.add_argument('--landmarks', type=non_negative_int, help="static posts (default the scenario's 8; 0: none)")
+    closed.add_argument('--association', choices=['ids', 'none'], default='ids',
+                        help='none: detections without ids, associated by the backend (slam perception only)')
     _report_options(closed)
 
     evaluate = command('evaluate', cmd_evaluate, 'evaluate the backend on seeded simulated episodes')
