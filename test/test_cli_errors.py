@@ -72,3 +72,16 @@ def test_an_unexpected_failure_is_one_line_unless_debug(capsys, monkeypatch) -> 
     )
     with pytest.raises(RuntimeError):
         main(['bag', 'repair', 'x', '--debug'])
+
+
+def test_the_domain_probe_time_comes_from_its_setting_and_is_checked() -> None:
+    """DYNOSLAM_DOMAIN_PROBE_S lengthens the probe on a slow machine; a bad value is a usage error, not a hang."""
+    import pytest
+
+    from dynoslam_tools.domain_probe import DEFAULT_PROBE_S, probe_timeout_s
+
+    assert probe_timeout_s({}) == DEFAULT_PROBE_S
+    assert probe_timeout_s({'DYNOSLAM_DOMAIN_PROBE_S': '7.5'}) == 7.5
+    for bad in ('0', '-1', 'nan', 'inf', 'abc'):
+        with pytest.raises(ValueError, match='DYNOSLAM_DOMAIN_PROBE_S'):
+            probe_timeout_s({'DYNOSLAM_DOMAIN_PROBE_S': bad})

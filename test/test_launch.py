@@ -167,7 +167,9 @@ def test_a_launch_refuses_a_domain_where_another_graph_runs(ros_context, ros_env
 
     other = Node('hsfm_sim', context=ros_context)  # another graph's simulator, as its publisher shows
     other.create_publisher(Clock, 'clock', SENSOR_QOS)
-    launch = CliProcess(in_tmp(tmp_path, '--no-backend'), ros_env)
+    # The probe returns as soon as it sees the publisher: a long bound costs nothing here and survives a loaded
+    # machine (at the default 1 s it missed the publisher at a load average of 15-20).
+    launch = CliProcess(in_tmp(tmp_path, '--no-backend'), {**ros_env, 'DYNOSLAM_DOMAIN_PROBE_S': '30'})
     code = launch.finish(timeout_s=60)
     assert code == 2, launch.output()
     domain = ros_env['ROS_DOMAIN_ID']

@@ -90,9 +90,13 @@ def cmd_launch(args: argparse.Namespace) -> int:
     if args.domain_id is not None:
         os.environ['ROS_DOMAIN_ID'] = str(args.domain_id)
     if not args.allow_shared_domain:
-        from dynoslam_tools.domain_probe import other_graph
+        from dynoslam_tools.domain_probe import other_graph, probe_timeout_s
 
-        if found := other_graph():
+        try:
+            timeout_s = probe_timeout_s()
+        except ValueError as error:
+            raise UsageError(str(error)) from None
+        if found := other_graph(timeout_s):
             domain = os.environ.get('ROS_DOMAIN_ID', '0') or '0'
             raise UsageError(
                 f'another graph is running on ROS_DOMAIN_ID={domain} ({", ".join(found[:3])}): two graphs on one '

@@ -5,8 +5,11 @@ on every "time jump", each bag records both. A launch therefore looks, before it
 publishers of the simulator's streams (``clock``, ``odom``, ``detections``) and refuses to start into a domain
 where it finds one, naming the domain and how to choose another.
 
-Discovery takes time: the probe watches the graph for up to ``timeout_s`` (1 s; a participant on the same host
-is announced within a few hundred milliseconds here) and returns as soon as it sees a publisher.
+Discovery takes time: the probe watches the graph for up to ``timeout_s`` and returns as soon as it sees a
+publisher. The default, 1 s (``DYNOSLAM_DOMAIN_PROBE_S`` overrides it), is what every launch into a free domain
+waits: a participant on the same host is announced within a few hundred milliseconds on a quiet machine, but at
+a load average of 15-20 on 2 cores the probe missed a simulator started before it, so a loaded or slow machine
+can give it longer.
 """
 
 from __future__ import annotations
@@ -15,6 +18,22 @@ import os
 import time
 
 SIMULATOR_STREAMS = ('/clock', '/odom', '/detections')
+PROBE_SETTING = 'DYNOSLAM_DOMAIN_PROBE_S'
+DEFAULT_PROBE_S = 1.0
+
+
+def probe_timeout_s(environ: dict[str, str] | os._Environ[str] = os.environ) -> float:
+    """The probe's time [s] from ``DYNOSLAM_DOMAIN_PROBE_S`` (a positive number), else 1 s."""
+    text = environ.get(PROBE_SETTING, '')
+    if not text:
+        return DEFAULT_PROBE_S
+    try:
+        value = float(text)
+    except ValueError:
+        value = float('nan')
+    if not value > 0 or value == float('inf'):
+        raise ValueError(f'{PROBE_SETTING}={text!r}: expected a positive number of seconds')
+    return value
 
 
 def _name(namespace: str, name: str) -> str:
@@ -24,13 +43,14 @@ def _name(namespace: str, name: str) -> str:
     return f'{namespace.rstrip("/")}/{name}'
 
 
-def other_graph(timeout_s: float = 1.0, poll_s: float = 0.05) -> list[str]:
+def other_graph(timeout_s: float | None = None, poll_s: float = 0.05) -> list[str]:
     """Descriptions ('/clock from hsfm_sim') of the simulator streams already published on this domain."""
     import rclpy
     from rclpy.context import Context
 
     from dynoslam_common.ros_env import apply_discovery
 
+    timeout_s = probe_timeout_s() if timeout_s is None else timeout_s
     apply_discovery(os.environ)
     context = Context()
     rclpy.init(context=context, domain_id=int(os.environ.get('ROS_DOMAIN_ID', '0') or 0))
