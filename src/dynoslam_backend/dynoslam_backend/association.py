@@ -22,8 +22,16 @@ the graph then sees ids as it would from the sensor:
   that second, 0.1 m at 8 m: robot RMSE 0.027 m instead of 0.020 m over seeds 1-5).
   Those detections were also used by the track's pedestrian variables: counted twice, mildly (the pedestrian
   chain constrains the robot little). A landmark is never dropped (it is the map);
-- moving: a confirmed track whose static hypothesis was rejected once (mean NIS above ``moving_nis``) is a
-  pedestrian (``moving``), never a landmark; until then it is undecided and not reported as one.
+- moving: a track whose detections show a velocity (the weighted least-squares line through its last
+  ``static_steps`` map-frame detections has a velocity whose chi-square exceeds ``moving_velocity_chi2``,
+  p = 1e-5) is a pedestrian (``moving``), never a landmark; until then it is undecided and not reported as
+  one. This replaced a test on the static filter's mean NIS (above 6 over 2 or more detections), which
+  declared 5 of the about 240 posts of seeds 6000-6029 moving, for good (a post at 8 m is seen with 0.16 m
+  of lateral noise; a mean of two chi-square(2) draws exceeds 6 with 1.7 % probability, and it was drawn
+  every sweep): each such post was a false pedestrian for the rest of its episode (MOTA -0.11 on seed 6015).
+  With the line test no post moved on those seeds (MOTA 0.870 -> 0.882; p = 1e-3 moved 11, the detections'
+  errors are correlated through the robot's pose). Pedestrians start from rest in the simulator: the
+  remaining misses are the sweeps before one has visibly moved (median 7 sweeps, 0.3 m at 2 m range).
 
 Pedestrian tracks get ids from ``track_id_base`` (``dynoslam_common.agent_ids.TRACK_ID_BASE``), never reused,
 so they cannot be mistaken for the simulator's true ids.
@@ -61,7 +69,9 @@ class AssociationConfig:
     static_nis: float = 3.0  # mean normalised innovation squared of the static filter below which it is static
     static_speed: float = 0.3  # [m/s] and the moving filter's speed below this
     history_steps: int = 19  # detections a track keeps for its landmark (< the graph's 20-step window)
-    moving_nis: float = 6.0  # mean static NIS (over confirm_hits or more) above which a track moves, for good
+    moving_nis: float = math.inf  # mean static NIS (over confirm_hits or more) above which a track moves (off)
+    moving_velocity_chi2: float = 23.03  # chi-square (2 dof, p = 1e-5) of the fitted velocity above which it moves
+    moving_fit_points: int = 3  # detections the velocity fit needs
     track_id_base: int = TRACK_ID_BASE
     landmark_id_base: int = LANDMARK_ID_BASE
 
@@ -89,7 +99,9 @@ class AssociatedTrack:
     static_nis: list[float] = field(default_factory=list)  # its last normalised innovations squared
     moved: bool = False  # the static hypothesis was rejected once
     history: list[tuple[int, float, float, float, float]] = field(default_factory=list)
-    """The last ``static_steps`` detections: (sweep, range, bearing, range sigma, bearing sigma)."""
+    """The last ``history_steps`` detections: (sweep, range, bearing, range sigma, bearing sigma)."""
+    points: list[tuple[float, np.ndarray, np.ndarray]] = field(default_factory=list)
+    """The last ``static_steps`` detections in the map frame: (time [s], point (2,), its covariance (2, 2))."""
 
     @property
     def position(self) -> np.ndarray:
@@ -106,6 +118,7 @@ class SweepAssociation:
     promoted: dict[int, int] = field(default_factory=dict)  # pedestrian track id -> its landmark id
     landmark_history: dict[int, list[tuple[int, float, float, float, float]]] = field(default_factory=dict)
     """New landmark id -> its earlier detections (sweep, range, bearing, range sigma, bearing sigma)."""
+    kept: np.ndarray | None = None  # (K,) indices of the input detections that ``detections`` holds (finite ones)
 
 
 def detection_points(
@@ -136,6 +149,8 @@ class Associator:
         self._next_track = config.track_id_base
         self._next_landmark = config.landmark_id_base
         self.sweep = -1  # index of the last sweep associated (the graph's step when every sweep is a step)
+        self.time = 0.0  # [s] since the first sweep (the sum of the dt given)
+        self.last: SweepAssociation | None = None  # what the last sweep's association gave (for its scoring)
 
     @property
     def confirmed(self) -> set[int]:
@@ -161,6 +176,7 @@ class Associator:
         finite &= np.isfinite(detections.range_stds) & np.isfinite(detections.bearing_stds)
         detections = detections.subset(finite)
         self.sweep += 1
+        self.time += max(dt, 0.0)
         for track in self.tracks.values():
             self._predict(track, dt)
         points, noises = detection_points(detections, np.asarray(pose, dtype=float), np.asarray(pose_covariance))
@@ -187,7 +203,8 @@ class Associator:
         labelled = DetectionsInput(
             ids, detections.ranges, detections.bearings, detections.range_stds, detections.bearing_stds
         )
-        return SweepAssociation(labelled, births, deaths, promoted, history)
+        self.last = SweepAssociation(labelled, births, deaths, promoted, history, np.flatnonzero(finite))
+        return self.last
 
     def _row(self, detections: DetectionsInput, column: int) -> tuple[int, float, float, float, float]:
         return (
@@ -235,7 +252,11 @@ class Associator:
         if track.kind is TrackKind.TENTATIVE and track.hits >= self.config.confirm_hits:
             track.kind = TrackKind.CONFIRMED
         if track.kind is not TrackKind.STATIC:
+            track.points = [*track.points[-(self.config.static_steps - 1) :], (self.time, point.copy(), noise.copy())]
             self._update_static_hypothesis(track, point, noise)
+            c = self.config
+            if len(track.points) >= c.moving_fit_points:
+                track.moved |= velocity_statistic(track.points) > c.moving_velocity_chi2
 
     def _update_static_hypothesis(self, track: AssociatedTrack, point: np.ndarray, noise: np.ndarray) -> None:
         innovation = point - track.static_mean
@@ -281,6 +302,7 @@ class Associator:
             covariance,
             static_mean=point.copy(),
             static_covariance=noise.copy(),
+            points=[(self.time, point.copy(), noise.copy())],
         )
         self._next_track += 1
         self.tracks[track.id] = track
@@ -304,6 +326,32 @@ class Associator:
         return promoted, history
 
 
+
+
+def velocity_statistic(points: list[tuple[float, np.ndarray, np.ndarray]]) -> float:
+    """Squared Mahalanobis norm of the velocity of the weighted least-squares line p0 + v t through map-frame
+    ``points`` (time [s], point, covariance): chi-square with 2 dof for a point that does not move.
+
+    The moving decision's test. The mean static NIS reacts late to a pedestrian starting from rest (the
+    static filter's mean follows it, and the early, small innovations dilute the mean): measured on seeds
+    6000-6009 it decided after 8 detections (median; 0.3 m walked), and the undecided, unreported pedestrians
+    were 86 % of the misses. A line through the same detections tests the one thing that tells a pedestrian
+    from a post, with 2 dof instead of 2 per detection.
+    """
+    times = np.array([t for t, _, _ in points])
+    times -= times.mean()
+    normal, right = np.zeros((4, 4)), np.zeros(4)
+    for tau, (_, point, covariance) in zip(times, points, strict=True):
+        weight = np.linalg.inv(covariance)
+        design = np.hstack((np.eye(2), tau * np.eye(2)))  # (2, 4): p0, v
+        normal += design.T @ weight @ design
+        right += design.T @ weight @ point
+    try:
+        covariance = np.linalg.inv(normal)
+    except np.linalg.LinAlgError:  # every detection at one time: no velocity
+        return 0.0
+    velocity = (covariance @ right)[2:]
+    return float(velocity @ np.linalg.solve(covariance[2:, 2:], velocity))
 
 
 def predict_pose(

@@ -20,7 +20,7 @@ import enum
 import math
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from typing import Protocol
 
 import gtsam
@@ -36,7 +36,7 @@ from dynoslam_backend.windowed import solve_window
 from dynoslam_common import metrics
 from dynoslam_common.metrics import Calibration, MeanInterval, Percentiles, PredictionErrors, mean_interval
 from dynoslam_common.records import NOT_STORED
-from dynoslam_experiments.tracking_metrics import ClearMot, MotMetrics
+from dynoslam_experiments.tracking_metrics import AssociationLinks, AssociationScore, ClearMot, MotMetrics
 from dynoslam_sim.controller import GoToGoalController
 from dynoslam_sim.scenario import ScenarioConfig, generate_scenario
 from dynoslam_sim.sensors import Association, Detections, SensorConfig
@@ -108,6 +108,9 @@ class Recording:
     seed: int
     inputs: list[StepInput]
     truth: list[GroundTruth]
+    detection_agents: list[np.ndarray] | None = None
+    """Per step, the true agent id of each detection (the inputs' order) when the inputs carry none (sensor
+    without ids); None: the inputs' ids are the true ones."""
 
 
 @dataclass(frozen=True)
@@ -150,7 +153,10 @@ class OnlineMetrics:
     landmark_rmse: float = float('nan')  # static landmarks at the episode's end [m]; NaN without any
     landmark_nees: float = float('nan')  # mean over them (2 dof)
     landmark_count: int = 0
-    tracking: MotMetrics | None = None  # CLEAR-MOT of the backend's own association (sensor without ids)
+    tracking: MotMetrics | None = None  # CLEAR-MOT of the backend's own association (sensor without ids), filtered
+    smoothed_tracking: MotMetrics | None = None  # the same with each step's tracks taken when it leaves the window
+    association: AssociationScore | None = None  # precision / recall of the ids given to the detections
+    robot_rmse_with_ids: float = float('nan')  # filtered robot RMSE of the same recording with the sensor's ids [m]
 
 
 @dataclass(frozen=True)
@@ -234,6 +240,60 @@ class NeesSummary:
 
 
 @dataclass(frozen=True)
+class TrackingSummary:
+    """CLEAR-MOT and the association's precision / recall over episodes (sensor without ids), per episode means
+    with 95 % intervals; ``mota_pooled`` sums the errors and objects of every episode."""
+
+    mota: MeanInterval
+    motp: MeanInterval  # [m]
+    id_switches: MeanInterval  # per episode
+    false_tracks: MeanInterval  # per episode
+    misses: MeanInterval  # per episode (object-steps)
+    false_positives: MeanInterval  # per episode (track-steps)
+    mota_after_startup: MeanInterval  # the steps after the first second
+    startup_error_share: float  # of all errors (misses + false positives + ID switches), those of the first second
+    mota_pooled: float
+    association_precision: MeanInterval | None = None  # None: not scored (the smoothed tracks reuse the ids)
+    association_recall: MeanInterval | None = None
+    robot_rmse: MeanInterval | None = None  # filtered robot RMSE without ids [m] (the same as ``online``'s)
+    robot_rmse_with_ids: MeanInterval | None = None  # the same recordings with the sensor's ids [m]
+    robot_rmse_difference: MeanInterval | None = None  # without minus with ids, per episode (paired) [m]
+
+    @classmethod
+    def of(cls, episodes: Sequence[MotMetrics], online: Sequence[OnlineMetrics] = ()) -> TrackingSummary:
+        """Over ``episodes``; ``online`` (the same episodes' online metrics) adds association and RMSE."""
+
+        def over(name: str) -> MeanInterval:
+            return mean_interval([float(getattr(e, name)) for e in episodes])
+
+        errors = sum(e.misses + e.false_positives + e.id_switches for e in episodes)
+        objects = sum(e.objects for e in episodes)
+        scored = [o.association for o in online if o.association is not None]
+        with_ids = [o for o in online if not math.isnan(o.robot_rmse_with_ids)]
+        return cls(
+            mota=over('mota'), motp=over('motp'), id_switches=over('id_switches'),
+            false_tracks=over('false_tracks'), misses=over('misses'), false_positives=over('false_positives'),
+            mota_after_startup=over('mota_after_startup'),
+            startup_error_share=sum(e.startup_errors for e in episodes) / errors if errors else math.nan,
+            mota_pooled=1.0 - errors / objects if objects else math.nan,
+            association_precision=mean_interval([a.precision for a in scored]) if scored else None,
+            association_recall=mean_interval([a.recall for a in scored]) if scored else None,
+            robot_rmse=mean_interval([o.filtered.robot_rmse for o in with_ids]) if with_ids else None,
+            robot_rmse_with_ids=mean_interval([o.robot_rmse_with_ids for o in with_ids]) if with_ids else None,
+            robot_rmse_difference=mean_interval([o.filtered.robot_rmse - o.robot_rmse_with_ids for o in with_ids])
+            if with_ids
+            else None,
+        )
+
+    @property
+    def robot_rmse_ratio(self) -> float | None:
+        """Mean robot RMSE without ids over the mean with ids (None: no reference run)."""
+        if self.robot_rmse is None or self.robot_rmse_with_ids is None:
+            return None
+        return self.robot_rmse.mean / self.robot_rmse_with_ids.mean
+
+
+@dataclass(frozen=True)
 class BackendSummary:
     """Episodes of one backend configuration summarised (None: the protocol or the part was not run)."""
 
@@ -249,10 +309,8 @@ class BackendSummary:
     pedestrian_nees: NeesSummary | None = None
     landmark_rmse: MeanInterval | None = None  # online, static landmarks at each episode's end [m]
     landmark_nees: NeesSummary | None = None
-    mota: MeanInterval | None = None  # sensor without ids: CLEAR-MOT of the backend's association, per episode
-    motp: MeanInterval | None = None  # [m]
-    id_switches: MeanInterval | None = None  # per episode
-    false_tracks: MeanInterval | None = None  # per episode
+    tracking: TrackingSummary | None = None  # sensor without ids: the backend's association, filtered
+    smoothed_tracking: TrackingSummary | None = None  # its tracks of each step taken when the step leaves the window
     update_latency_ms: Percentiles | None = None  # pooled over every update
     forecast_latency_ms: Percentiles | None = None
     window_solve_ms: Percentiles | None = None
@@ -271,9 +329,14 @@ def detections_input(detections: Detections) -> DetectionsInput:
 
 
 def simulate(seed: int, config: EvaluationConfig) -> Recording:
-    """Run one episode with the go-to-goal controller and record inputs and truth per tick."""
+    """Run one episode with the go-to-goal controller and record inputs and truth per tick.
+
+    The sensor runs with ids (its draws do not depend on them); without ids (``Association.NONE``) the inputs get
+    id 0 and the true ids are kept aside in ``Recording.detection_agents``, for scoring the association.
+    """
     scenario = generate_scenario(seed, config.scenario, num_pedestrians=config.num_pedestrians)
-    sim = Simulation(scenario, SimulationConfig(max_duration=config.max_duration, sensors=config.sensors))
+    sensors = replace(config.sensors, association=Association.IDS)
+    sim = Simulation(scenario, SimulationConfig(max_duration=config.max_duration, sensors=sensors))
     controller = GoToGoalController()
     observation = sim.observe()
     inputs = [StepInput(observation.time_ns, None, detections_input(observation.detections))]
@@ -285,7 +348,29 @@ def simulate(seed: int, config: EvaluationConfig) -> Recording:
         measured = OdometryInput(odometry.speed, odometry.angular_speed, odometry.speed_std, odometry.angular_speed_std)
         inputs.append(StepInput(observation.time_ns, measured, detections_input(observation.detections)))
         truth.append(observation.ground_truth)
-    return Recording(seed, inputs, truth)
+    recording = Recording(seed, inputs, truth)
+    return without_ids(recording) if config.sensors.association is Association.NONE else recording
+
+
+def without_ids(recording: Recording) -> Recording:
+    """The recording with id 0 on every detection, the true ids kept in ``detection_agents``."""
+    agents = [step.detections.ids.copy() for step in recording.inputs]
+    inputs = [
+        replace(step, detections=replace(step.detections, ids=np.zeros_like(step.detections.ids)))
+        for step in recording.inputs
+    ]
+    return Recording(recording.seed, inputs, recording.truth, agents)
+
+
+def with_ids(recording: Recording) -> Recording:
+    """The recording with the true ids on its detections (the reference run of an association without ids)."""
+    if recording.detection_agents is None:
+        return recording
+    inputs = [
+        replace(step, detections=replace(step.detections, ids=agents))
+        for step, agents in zip(recording.inputs, recording.detection_agents, strict=True)
+    ]
+    return Recording(recording.seed, inputs, recording.truth)
 
 
 def _true_position(truth: GroundTruth, pedestrian: int) -> np.ndarray | None:
@@ -380,7 +465,7 @@ def evaluate_online(
     predicted, covariances, truths = [], [], []
     priors: dict[int, VelocityPrior] = {}
     associator = Associator() if config.sensors.association is Association.NONE else None
-    mot, estimate = ClearMot(), None
+    mot, smoothed_mot, links, estimate = ClearMot(), ClearMot(), AssociationLinks(), None
     for step, (step_input, truth) in enumerate(zip(recording.inputs, recording.truth, strict=True)):
         start = time.perf_counter()
         if associator is not None:
@@ -388,12 +473,13 @@ def evaluate_online(
             step_input = _associated(associator, slam, estimate, step_input, before)
         estimate = slam.update(step_input, priors)
         latencies.append(time.perf_counter() - start)
-        if associator is not None:
-            moving = associator.moving
-            reported = [p for p in estimate.pedestrians if p.detected and p.pedestrian in moving]
-            tracks = {p.pedestrian: p.position for p in reported}
-            mot.add(_visible(truth, config.sensors), tracks)
         detected_at.append({p.pedestrian for p in estimate.pedestrians if p.detected})
+        if associator is not None:
+            sweep = associator.last
+            links.add(_detection_agents(recording, step)[sweep.kept], sweep.detections.ids, sweep.promoted)
+            positions = {p.pedestrian: p.position for p in estimate.pedestrians}
+            tracks = _reported(estimate.robot_pose, positions, detected_at[-1], associator.moving, config.sensors)
+            mot.add(_visible(truth, config.sensors), tracks)
         filtered.add(
             estimate.robot_pose, truth, {p.pedestrian: p.position for p in estimate.pedestrians}, detected_at[-1]
         )
@@ -409,8 +495,14 @@ def evaluate_online(
         _collect_forecasts(recording, step, estimate, step_forecasts, predicted, covariances, truths)
         for retired, pose, positions in slam.pop_retired():
             smoothed.add(pose, recording.truth[retired], positions, detected_at[retired])
+            if associator is not None:
+                tracks = _reported(pose, positions, detected_at[retired], associator.moving, config.sensors)
+                smoothed_mot.add(_visible(recording.truth[retired], config.sensors), tracks)
     for retired, pose, positions in slam.window():
         smoothed.add(pose, recording.truth[retired], positions, detected_at[retired])
+        if associator is not None:
+            tracks = _reported(pose, positions, detected_at[retired], associator.moving, config.sensors)
+            smoothed_mot.add(_visible(recording.truth[retired], config.sensors), tracks)
     landmark_rmse, landmark_nees, landmark_count = _landmark_accuracy(slam, recording.truth[-1], associator is None)
     return OnlineMetrics(
         filtered=filtered.accuracy(),
@@ -426,7 +518,37 @@ def evaluate_online(
         landmark_nees=landmark_nees,
         landmark_count=landmark_count,
         tracking=mot.result() if associator is not None else None,
+        smoothed_tracking=smoothed_mot.result() if associator is not None else None,
+        association=links.result() if associator is not None else None,
     )
+
+
+def _detection_agents(recording: Recording, step: int) -> np.ndarray:
+    """The true agent of each detection of ``step`` (a dataset's recording carries them as its ids)."""
+    if recording.detection_agents is not None:
+        return recording.detection_agents[step]
+    return recording.inputs[step].detections.ids
+
+
+def _reported(
+    pose: np.ndarray,
+    positions: dict[int, np.ndarray],
+    detected: set[int],
+    moving: set[int],
+    sensors: SensorConfig,
+) -> dict[int, np.ndarray]:
+    """The pedestrian tracks a tracker reports at a step, by track id: the tracks known to move that were
+    detected, or that the sensor missed inside its field of view (bridged, as a tracker bridges its detector's
+    misses; outside the field of view it cannot tell a track that walked away from one that is still there).
+
+    Bridging the misses: degraded sensing (120°, 30 % misses), seeds 6000-6009, MOTA 0.47 -> 0.64 (the
+    misses of detected-only tracks were 59 % sensor misses); full sensing has none to bridge.
+    """
+    ids = [p for p in positions if p in moving]
+    if not ids:
+        return {}
+    seen = _in_view(np.asarray(pose), np.array([positions[p] for p in ids]), sensors)
+    return {p: positions[p] for p, inside in zip(ids, seen, strict=True) if p in detected or inside}
 
 
 def _associated(
@@ -456,13 +578,20 @@ def _map_covariance(estimate: StepEstimate) -> np.ndarray:
     return rotation @ estimate.robot_covariance @ rotation.T
 
 
-def _visible(truth: GroundTruth, sensors: SensorConfig) -> dict[int, np.ndarray]:
-    """True positions of the pedestrians the sensor could see (range and field of view), by true id."""
-    x, y, heading = truth.robot_pose
-    offset = truth.positions - np.array([x, y])
+def _in_view(pose: np.ndarray, positions: np.ndarray, sensors: SensorConfig) -> np.ndarray:
+    """(N,) whether each of ``positions`` (N, 2) is within the sensor's range and field of view from ``pose``."""
+    x, y, heading = pose
+    offset = np.asarray(positions).reshape(-1, 2) - np.array([x, y])
     bearings = (np.arctan2(offset[:, 1], offset[:, 0]) - heading + np.pi) % (2 * np.pi) - np.pi
-    seen = np.hypot(offset[:, 0], offset[:, 1]) <= sensors.max_range
-    seen &= np.abs(bearings) <= 0.5 * sensors.field_of_view
+    return (np.hypot(offset[:, 0], offset[:, 1]) <= sensors.max_range) & (
+        np.abs(bearings) <= 0.5 * sensors.field_of_view
+    )
+
+
+def _visible(truth: GroundTruth, sensors: SensorConfig) -> dict[int, np.ndarray]:
+    """True positions of the pedestrians the sensor could see (range and field of view), by true id: CLEAR-MOT's
+    objects (a pedestrian the sensor randomly missed is one; the simulator models no occlusion)."""
+    seen = _in_view(np.asarray(truth.robot_pose), truth.positions, sensors)
     return {int(i): p for i, p, s in zip(truth.ids, truth.positions, seen, strict=True) if s}
 
 
@@ -570,6 +699,11 @@ def evaluate_episode(
     online = None
     if 'online' in config.protocols:
         online = evaluate_online(recording, config, make_forecaster() if make_forecaster else None)
+        if config.sensors.association is Association.NONE:  # the same recording with ids: the reference RMSE
+            reference_config = replace(config, sensors=replace(config.sensors, association=Association.IDS))
+            forecaster = make_forecaster() if make_forecaster else None
+            reference = evaluate_online(with_ids(recording), reference_config, forecaster)
+            online = replace(online, robot_rmse_with_ids=reference.filtered.robot_rmse)
     return EpisodeMetrics(seed, len(recording.inputs), len(recording.truth[0].ids), windowed, online)
 
 
@@ -582,10 +716,7 @@ def summarize(results: Sequence[EpisodeMetrics], backend: BackendConfig) -> Back
     online = [r.online for r in results if r.online is not None]
     forecasts = [o.forecasts for o in online if o.forecasts is not None]
     mapped = [o for o in online if o.landmark_count]  # episodes with static landmarks
-    tracked = [o.tracking for o in online if o.tracking is not None]  # episodes without ids
-
-    def over_tracked(name: str) -> MeanInterval | None:
-        return mean_interval([float(getattr(t, name)) for t in tracked]) if tracked else None
+    tracked = [o for o in online if o.tracking is not None]  # episodes without ids
     calibration = {}
     for horizon in HORIZONS:
         calibrated = [f.calibration[horizon] for f in forecasts if horizon in f.calibration]
@@ -613,10 +744,10 @@ def summarize(results: Sequence[EpisodeMetrics], backend: BackendConfig) -> Back
         landmark_nees=NeesSummary.of([o.landmark_nees for o in mapped], [o.landmark_count for o in mapped], 2)
         if mapped
         else None,
-        mota=over_tracked('mota'),
-        motp=over_tracked('motp'),
-        id_switches=over_tracked('id_switches'),
-        false_tracks=over_tracked('false_tracks'),
+        tracking=TrackingSummary.of([o.tracking for o in tracked], tracked) if tracked else None,
+        smoothed_tracking=TrackingSummary.of([o.smoothed_tracking for o in tracked if o.smoothed_tracking])
+        if tracked
+        else None,
         update_latency_ms=Percentiles.of([t for o in online for t in o.update_latencies_s], 1e3),
         forecast_latency_ms=Percentiles.of([t for o in online for t in o.forecast_latencies_s], 1e3),
         window_solve_ms=Percentiles.of([t for w in windowed for t in w.solve_times_s], 1e3),

@@ -316,6 +316,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.write:
         settings = _run_settings(run) | {'protocols': list(experiment.protocols)}
         _write_report(args.write, f'Backend evaluation: prior {args.prior}, {args.episodes} episodes', settings, table)
+        # beside the page, the whole run: `dynoslam report --tracking-eval FILE.json` renders its tracking section
+        args.write.with_suffix('.json').write_text(json.dumps(to_json(run), indent=1, default=str) + '\n')
     if args.json:
         _emit(to_json(run), True)
     return 0
