@@ -4,10 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from dynoslam_backend.association import AssociationConfig, Associator, TrackKind, detection_points
+from dynoslam_backend.association import (
+    AssociationConfig,
+    Associator,
+    TrackKind,
+    detection_points,
+    velocity_statistic,
+)
 from dynoslam_backend.inputs import DetectionsInput
 from dynoslam_common.agent_ids import LANDMARK_ID_BASE, TRACK_ID_BASE
-from dynoslam_experiments.tracking_metrics import ClearMot
+from dynoslam_experiments.tracking_metrics import AssociationLinks, ClearMot
 
 RANGE_STD, BEARING_STD, DT = 0.05, 0.02, 0.1
 POSE_COVARIANCE = np.diag([1e-6, 1e-6, 1e-6])
@@ -124,5 +130,102 @@ def test_an_episode_without_ids_is_tracked_and_mapped() -> None:
     assert reference.tracking is None and tracking is not None
     assert tracking.id_switches <= 1 and tracking.false_tracks <= 1 and tracking.motp < 0.15
     assert tracking.mota > 0.7  # the misses are the first second's: standing pedestrians look like posts
+    assert tracking.startup_errors >= 0.8 * (tracking.misses + tracking.false_positives + tracking.id_switches)
+    assert mapped.smoothed_tracking.mota > max(tracking.mota, 0.95)  # 2 s later the walkers are known to move
+    assert mapped.association.precision > 0.99 and mapped.association.recall > 0.99
     assert mapped.landmark_count >= 5 and mapped.landmark_rmse < 0.15
     assert mapped.filtered.robot_rmse < 2.0 * reference.filtered.robot_rmse + 0.01
+
+
+POSTS_AT_8M = 8.0 * np.stack((np.cos(np.arange(8) * np.pi / 4), np.sin(np.arange(8) * np.pi / 4)), axis=1)
+
+
+def _posts_moved(config: AssociationConfig, seed: int, sweeps: int = 12) -> tuple[bool, Associator]:
+    """Whether any of eight posts 8 m away (0.16 m lateral noise) was declared moving within ``sweeps``."""
+    rng, associator = np.random.default_rng(seed), Associator(config)
+    for step in range(sweeps):
+        associator.associate(sweep(POSTS_AT_8M, rng=rng), np.zeros(3), POSE_COVARIANCE, DT if step else 0.0)
+        if any(track.moved for track in associator.tracks.values()):
+            return True, associator
+    return False, associator
+
+
+def test_far_posts_are_not_declared_moving_and_become_landmarks() -> None:
+    # the old rule (mean static NIS > 6 over 2 or more detections) declared one of them moving, for good
+    old = AssociationConfig(moving_nis=6.0, moving_velocity_chi2=np.inf)
+    assert _posts_moved(old, 3)[0]
+    assert not any(_posts_moved(AssociationConfig(), seed)[0] for seed in range(50))
+    moved, associator = _posts_moved(AssociationConfig(), 3, sweeps=20)
+    assert not moved and len(associator.landmarks) == 8 and not associator.moving
+
+
+def test_a_pedestrian_starting_from_rest_is_moving_once_it_has_visibly_moved() -> None:
+    rng, associator = np.random.default_rng(0), Associator()
+    decided = None
+    for step in range(20):
+        t = step * DT
+        walker = np.array([[2.0 + 0.75 * t**2, 0.0]])  # 1.5 m/s^2 from rest, 2 m away
+        associator.associate(sweep(walker, rng=rng), np.zeros(3), POSE_COVARIANCE, DT if step else 0.0)
+        if associator.moving and decided is None:
+            decided = step
+    assert decided is not None and 4 <= decided <= 9  # 0.5 s: 0.19 m walked, 4 sigmas of the range noise
+    assert not associator.landmarks
+
+
+def test_velocity_statistic_is_the_squared_velocity_over_its_variance() -> None:
+    sigma, times = 0.1, np.arange(5) * 0.1
+    covariance = np.eye(2) * sigma**2
+    velocity = np.array([0.5, 0.0])
+    points = [(t, np.array([1.0, 2.0]) + velocity * t, covariance) for t in times]
+    variance = sigma**2 / np.sum((times - times.mean()) ** 2)  # of a least-squares slope
+    assert np.isclose(velocity_statistic(points), 0.25 / variance)
+    assert velocity_statistic([(t, np.array([1.0, 2.0]), covariance) for t in times]) < 1e-20
+    assert velocity_statistic([(0.0, np.zeros(2), covariance)] * 3) == 0.0  # one instant: no velocity
+
+
+def test_clear_mot_keeps_a_valid_correspondence_and_counts_a_switch_after_a_gap() -> None:
+    mot = ClearMot(threshold=0.5, startup_steps=1)
+    a = np.array([0.0, 0.0])
+    mot.add({1: a}, {})  # start-up: one miss
+    mot.add({1: a}, {10: a + 0.3})
+    mot.add({1: a}, {10: a + 0.3, 20: a + 0.05})  # 10 is kept though 20 is nearer: 20 a false positive
+    mot.add({1: a}, {})  # a gap: a miss
+    mot.add({1: a}, {20: a + 0.1})  # back with another track: an ID switch across the gap
+    result = mot.result()
+    assert (result.objects, result.matches, result.misses, result.false_positives) == (5, 3, 2, 1)
+    assert result.id_switches == 1 and np.isclose(result.mota, 1 - 4 / 5)
+    assert np.isclose(result.motp, (0.3 * np.sqrt(2) * 2 + 0.1 * np.sqrt(2)) / 3)
+    assert (result.startup_objects, result.startup_errors) == (1, 1)
+    assert np.isclose(result.mota_after_startup, 1 - 3 / 4)
+    assert result.false_tracks == 0  # 20 matched 1 of 2 steps reported: half is not fewer than half
+
+
+def test_association_links_score_swaps_and_keep_a_promoted_track() -> None:
+    links = AssociationLinks()
+    post = LANDMARK_ID_BASE + 7  # a post's true id
+    links.add(np.array([1, 2, 3, post]), np.array([100, 101, 102, 103]))
+    # 1 and 2 swapped; pedestrian 3 standing still promoted to a landmark: its track continues
+    links.add(np.array([1, 2, 3, post]), np.array([101, 100, LANDMARK_ID_BASE, 103]), {102: LANDMARK_ID_BASE})
+    links.add(np.array([1, 2]), np.array([101, 100]))
+    score = links.result()
+    # true links: 1, 2, 3 at the second sweep, 1, 2 at the third; kept: 3's, then 1's and 2's
+    assert (score.true_links, score.recall) == (5, 0.6)
+    # links made: 101, 100, the landmark, then 101, 100; right: the landmark's and the third sweep's (the post's
+    # link joins no pedestrian and is not counted)
+    assert (score.links_made, score.precision) == (5, 0.6)
+
+
+def test_clear_mot_objects_are_the_pedestrians_in_view_and_misses_in_view_are_bridged() -> None:
+    from dynoslam_experiments.slam_evaluation import _reported, _visible
+    from dynoslam_sim.sensors import SensorConfig
+    from dynoslam_sim.simulation import GroundTruth
+
+    front = SensorConfig(field_of_view=np.pi / 2, max_range=5.0)
+    positions = np.array([[2.0, 0.0], [-2.0, 0.0], [6.0, 0.0]])  # ahead, behind, beyond range
+    truth = GroundTruth((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), np.array([1, 2, 3]), positions, np.zeros((3, 2)),
+                        np.zeros(3))
+    assert list(_visible(truth, front)) == [1]
+    tracks = {10: positions[0], 20: positions[1], 30: positions[0] + 0.1}
+    # 10 and 20 missed by the sensor: 10 bridged (in view), 20 not (behind); 30 detected but not known to move
+    assert list(_reported(np.zeros(3), tracks, set(), {10, 20}, front)) == [10]
+    assert list(_reported(np.zeros(3), tracks, {20}, {10, 20}, front)) == [10, 20]

@@ -279,3 +279,65 @@ def test_the_graph_section_shows_both_sides_and_the_computed_verdicts() -> None:
     text = '\n'.join(graph_section(result))
     assert '6000–6049' in text and '| success rate | 0.900 [0.800, 0.950] | 0.960 [0.900, 0.990] | -0.060 |' in text
     assert '- success rate (graph >= in-process - 3 points): **not met**' in text
+
+
+def tracking_run(mota: float, id_switches: float, rmse: float, degraded: bool = False) -> BackendRun:
+    """A hand-made ``evaluate --association none`` run: robot RMSE ``rmse`` without ids, 0.020 m with."""
+    from dynoslam_experiments.runs import DEGRADED_SENSING
+    from dynoslam_experiments.slam_evaluation import TrackingSummary
+
+    tracking = TrackingSummary(
+        mota=interval(mota, mota - 0.01, mota + 0.01), motp=interval(0.07), id_switches=interval(id_switches),
+        false_tracks=interval(0.1), misses=interval(60.0), false_positives=interval(2.0),
+        mota_after_startup=interval(0.99), startup_error_share=0.9, mota_pooled=mota,
+        association_precision=interval(0.999), association_recall=interval(0.998), robot_rmse=interval(rmse),
+        robot_rmse_with_ids=interval(0.020), robot_rmse_difference=interval(rmse - 0.020),
+    )
+    smoothed = replace(tracking, mota=interval(0.995), association_precision=None, association_recall=None,
+                       robot_rmse=None, robot_rmse_with_ids=None, robot_rmse_difference=None)
+    backend = replace(summary(CVM_PRED, interval(CVM_LM)), tracking=tracking, smoothed_tracking=smoothed)
+    sensing = DEGRADED_SENSING if degraded else {}
+    experiment = BackendExperiment(episodes=100, seed=6000, protocol='online', association='none', **sensing)
+    return BackendRun(experiment, 'simulated (go-to-goal robot)', (6000, 6099), backend, MACHINE)
+
+
+@pytest.mark.parametrize('meets', [True, False])
+def test_tracking_goals_follow_the_numbers_of_full_sensing(meets: bool) -> None:
+    from dynoslam_experiments.report_tracking import goal_line, tracking_goal_checks
+
+    full = tracking_run(0.96, 0.5, 0.021) if meets else tracking_run(0.90, 1.5, 0.023)
+    degraded = tracking_run(0.10, 9.0, 0.5, degraded=True)  # decides nothing
+    checks = tracking_goal_checks([degraded, full])
+    assert [check.met for check in checks] == [meets] * 3
+    assert checks[0].goal == f'MOTA without ids, full sensing, online ≥ {GOALS.tracking_mota_min}'
+    assert checks[2].measured == ('1.050 ×' if meets else '1.150 ×')
+    lines = [goal_line(check) for check in checks]
+    assert all(line.endswith('**met**' if meets else '**not met**') for line in lines)
+    assert tracking_goal_checks([degraded])[0].met is None  # no full-sensing run: not run, neither met nor missed
+
+
+def test_tracking_section_renders_from_evaluate_json(tmp_path: Path) -> None:
+    from dynoslam_experiments.report_tracking import load_tracking_run, tracking_section
+
+    paths = []
+    for name, run in (('full', tracking_run(0.88, 0.3, 0.021)), ('degraded', tracking_run(0.6, 4.0, 0.03, True))):
+        paths.append(tmp_path / f'tracking_{name}.json')
+        paths[-1].write_text(json.dumps(to_json(run)))  # what `evaluate --write` puts beside its page
+    runs = [load_tracking_run(path) for path in paths]
+    text = '\n'.join(tracking_section(runs))
+    assert '### Full sensing: 10 episodes, seeds 6000–6099' in text and '### Degraded sensing' in text
+    assert '| MOTA | 0.880 [0.870, 0.890] | 0.995 [0.995, 0.995] |' in text
+    assert '| association precision (detection links) | 0.999 [0.999, 0.999] | – |' in text
+    assert '| robot RMSE ratio, without / with ids | 1.050 | – |' in text
+    assert '- MOTA without ids, full sensing, online ≥ 0.95: 0.880 [0.870, 0.890]: **not met**' in text
+    assert '- ID switches per episode, full sensing ≤ 1: 0.30 [0.30, 0.30]: **met**' in text
+    with_ids = tmp_path / 'with_ids.json'
+    with_ids.write_text(json.dumps(to_json(method_run(Method.CVM, summary(CVM_PRED, interval(CVM_LM))).run)))
+    with pytest.raises(ValueError, match='association none'):
+        load_tracking_run(with_ids)
+    save_results(tmp_path / 'results.json', replace(results(True), tracking=runs))
+    assert load_results(tmp_path / 'results.json').tracking == runs
+    page = render(replace(results(True), tracking=runs), [], [], '2026-01-01 00:00 UTC')
+    assert '## 2b. Tracking without ids' in page
+    rows = goal_rows(replace(results(True), tracking=runs))
+    assert ['MOTA without ids, full sensing, online ≥ 0.95', '0.880 [0.870, 0.890]', '**no**'] in rows

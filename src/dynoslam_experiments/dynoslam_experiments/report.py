@@ -35,6 +35,7 @@ from dynoslam_experiments.report_runs import (
     save_results,
     timed,
 )
+from dynoslam_experiments.report_tracking import load_tracking_run
 from dynoslam_experiments.runs import Machine
 
 README_BEGIN, README_END = '<!-- results:begin -->', '<!-- results:end -->'
@@ -62,6 +63,7 @@ def run_report(settings: ReportSettings) -> ReportResults:
         cost=cost,
         ethucy=ethucy,
         graph_eval=None if settings.graph_eval is None else json.loads(settings.graph_eval.read_text()),
+        tracking=[load_tracking_run(path) for path in settings.tracking_eval] or None,
         wall_time_s={**times, 'total': time.monotonic() - started},
     )
     settings.out.mkdir(parents=True, exist_ok=True)
@@ -106,6 +108,9 @@ def add_report_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--graph-eval', type=Path, metavar='FILE.json',
                         help='section 4b from `dynoslam graph-eval --write FILE.md` (its FILE.json): the node graph '
                         'beside the in-process loop on the same seeds')
+    parser.add_argument('--tracking-eval', type=Path, nargs='+', default=[], metavar='FILE.json',
+                        help='section 2b from `dynoslam evaluate --association none --write FILE.md` (its FILE.json), '
+                        'one per sensing: tracking without ids, CLEAR-MOT and the goals')
     parser.add_argument('--sections', nargs='+', choices=SECTIONS, default=list(SECTIONS))
     parser.add_argument('--json', action='store_true')
 
@@ -124,6 +129,7 @@ def run_report_command(args: argparse.Namespace) -> dict[str, Any]:
         workers=args.workers,
         sections=tuple(Section(section) for section in args.sections),
         graph_eval=args.graph_eval,
+        tracking_eval=tuple(args.tracking_eval),
     )
     results = run_report(settings)
     print('\n'.join(headline(results)))

@@ -563,6 +563,10 @@ def goal_checks(results: ReportResults) -> list[GoalCheck]:
                                    ('FDE', average.best_fde, GOALS.ethucy.best_fde)):
             checks.append(_check(f'ETH/UCY best of 20 {name} ≤ {bound} m', value, lambda v, b=bound: v <= b, 'm'))
     checks += [check for check in (forecast_cost_goal(results),) if check is not None]
+    if results.tracking:
+        from dynoslam_experiments.report_tracking import tracking_goal_checks
+
+        checks += tracking_goal_checks(results.tracking)
     return checks
 
 
@@ -787,6 +791,10 @@ def render(results: ReportResults, figures: Sequence[FigureFile], cards: Sequenc
             _backend_table(results.degraded, windowed=False),
             '',
         ]
+    if results.tracking:
+        from dynoslam_experiments.report_tracking import tracking_section
+
+        parts += tracking_section(results.tracking)
     if results.table1 is not None or results.degraded is not None:
         parts += [
             '## 3. Forecast calibration (online, from the SLAM estimates)',

@@ -113,6 +113,9 @@ class Goals:
     ethucy: EthUcyGoals = ETHUCY_GOALS  # the ETH/UCY command's own goals
     closed_loop_collision_max: float = 0.02  # stochastic GAT, invisible circle crossing, 20 pedestrians, SLAM
     closed_loop_success_min: float = 0.95  # the same cell
+    tracking_mota_min: float = 0.95  # CLEAR-MOT MOTA without ids, full sensing, online (filtered), per-episode mean
+    tracking_id_switches_max: float = 1.0  # per episode, the same run
+    tracking_rmse_vs_ids_max: float = 1.10  # robot RMSE without ids over with ids, the same recordings
 
 
 GOALS = Goals()

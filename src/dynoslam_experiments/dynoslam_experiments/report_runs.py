@@ -139,6 +139,7 @@ class ReportSettings:
     workers: int = 2
     sections: tuple[Section, ...] = SECTIONS
     graph_eval: Path | None = None  # the JSON of ``dynoslam graph-eval --write FILE.md`` (FILE.json): section 4b
+    tracking_eval: tuple[Path, ...] = ()  # JSONs of ``dynoslam evaluate --association none --write FILE.md``: 2b
 
 
 @dataclass(frozen=True)
@@ -204,6 +205,7 @@ class ReportResults:
     cost: CostResults | None = None
     ethucy: dict[Method, EthUcyRun] | None = None
     graph_eval: dict[str, Any] | None = None  # ``dynoslam graph-eval``'s result (graph_scoring's row format)
+    tracking: list[BackendRun] | None = None  # ``dynoslam evaluate --association none`` runs (section 2b)
     wall_time_s: dict[str, float] = field(default_factory=dict)  # per part, and 'total'
 
 
