@@ -466,6 +466,7 @@ def evaluate_online(
     priors: dict[int, VelocityPrior] = {}
     associator = Associator() if config.sensors.association is Association.NONE else None
     mot, smoothed_mot, links, estimate = ClearMot(), ClearMot(), AssociationLinks(), None
+    walkers: set[int] = set()  # tracks known to move, also after their death (a moving track is never a landmark)
     for step, (step_input, truth) in enumerate(zip(recording.inputs, recording.truth, strict=True)):
         start = time.perf_counter()
         if associator is not None:
@@ -480,6 +481,7 @@ def evaluate_online(
             positions = {p.pedestrian: p.position for p in estimate.pedestrians}
             tracks = _reported(estimate.robot_pose, positions, detected_at[-1], associator.moving, config.sensors)
             mot.add(_visible(truth, config.sensors), tracks)
+            walkers |= associator.moving
         filtered.add(
             estimate.robot_pose, truth, {p.pedestrian: p.position for p in estimate.pedestrians}, detected_at[-1]
         )
@@ -496,12 +498,12 @@ def evaluate_online(
         for retired, pose, positions in slam.pop_retired():
             smoothed.add(pose, recording.truth[retired], positions, detected_at[retired])
             if associator is not None:
-                tracks = _reported(pose, positions, detected_at[retired], associator.moving, config.sensors)
+                tracks = _reported(pose, positions, detected_at[retired], walkers, config.sensors)
                 smoothed_mot.add(_visible(recording.truth[retired], config.sensors), tracks)
     for retired, pose, positions in slam.window():
         smoothed.add(pose, recording.truth[retired], positions, detected_at[retired])
         if associator is not None:
-            tracks = _reported(pose, positions, detected_at[retired], associator.moving, config.sensors)
+            tracks = _reported(pose, positions, detected_at[retired], walkers, config.sensors)
             smoothed_mot.add(_visible(recording.truth[retired], config.sensors), tracks)
     landmark_rmse, landmark_nees, landmark_count = _landmark_accuracy(slam, recording.truth[-1], associator is None)
     return OnlineMetrics(
