@@ -33,7 +33,7 @@ import numpy as np
 
 from dynoslam_backend.association import AssociationConfig, Associator, SweepAssociation, predict_pose
 from dynoslam_backend.graph import VelocityPrior
-from dynoslam_backend.inputs import DetectionsInput, StepInput
+from dynoslam_backend.inputs import StepInput
 from dynoslam_backend.slam import DynamicSlam, StepEstimate, map_frame_covariance
 
 
@@ -45,6 +45,7 @@ class SweepTracker:
         self.associator = Associator(self.config)
         self.last: StepEstimate | None = None  # the SLAM's estimate of the last sweep this tracker labelled
         self.last_association: SweepAssociation | None = None
+        self.last_kept = np.zeros(0, dtype=np.int64)  # indices in the last sweep of its labelled detections
         self._next_ids = (self.config.track_id_base, self.config.landmark_id_base)  # after every id given so far
 
     def update(
@@ -66,7 +67,8 @@ class SweepTracker:
             raise ValueError(f'stamp {step_input.time_ns} ns does not follow the last step ({slam.time_ns} ns)')
         elif self.last is None or not self.last.step == self.associator.sweep == slam.step:
             raise ValueError(f'the SLAM is at step {slam.step}, the association at {self.associator.sweep}')
-        detections, problems = _plausible(step_input)
+        plausible, problems = _plausible(step_input)
+        detections = step_input.detections.subset(plausible)
         if self.last is None:
             start = slam.initial_pose
             pose, covariance, dt = np.array([start.x(), start.y(), start.theta()]), slam.initial_covariance, 0.0
@@ -84,6 +86,7 @@ class SweepTracker:
         estimate = slam.update(replace(step_input, detections=association.detections), velocity_priors)
         estimate.problems[:0] = problems
         self.last, self.last_association = estimate, association
+        self.last_kept = plausible[association.kept]
         return estimate
 
     def _count_ids(self, association: SweepAssociation) -> None:
@@ -107,9 +110,9 @@ class SweepTracker:
         return self.associator.moving
 
 
-def _plausible(step_input: StepInput) -> tuple[DetectionsInput, list[str]]:
-    """The sweep's detections with plausible values (``DetectionsInput.valid`` without its id check)."""
+def _plausible(step_input: StepInput) -> tuple[np.ndarray, list[str]]:
+    """Indices of the sweep's detections with plausible values (``DetectionsInput.valid`` without its id check)."""
     detections = step_input.detections
     numbered = replace(detections, ids=np.arange(len(detections), dtype=np.int64))
     kept, problems = numbered.valid()
-    return detections.subset(kept.ids), problems
+    return kept.ids, problems
