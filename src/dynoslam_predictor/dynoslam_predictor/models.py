@@ -10,6 +10,7 @@ import torch
 
 from dynoslam_common.forecasts import constant_velocity
 from dynoslam_common.models import ModelName
+from dynoslam_predictor.calibration import CovarianceCalibration, from_card
 from dynoslam_predictor.features import SceneState, state_from_positions
 from dynoslam_predictor.inference import NumpyRollout
 from dynoslam_predictor.interface import ForecastBatch, History, Predictor
@@ -72,11 +73,17 @@ class LearnedPredictor:
 
     name = 'learned'
 
-    def __init__(self, net: MotionNet, dt: float, num_samples: int = 0, noise_scale: float = 1.0) -> None:
+    def __init__(
+        self, net: MotionNet, dt: float, num_samples: int = 0, noise_scale: float = 1.0,
+        calibration: CovarianceCalibration | None = None,
+    ) -> None:
         self.net = net.eval()
         self.dt = dt
         self.num_samples = num_samples  # used when predict() is called with num_samples = 0
         self.noise_scale = noise_scale
+        if calibration is not None:
+            _check_dt(calibration.dt, dt, 'the covariance calibration')
+        self.calibration = calibration  # applied to the Monte-Carlo covariance; None: the raw second moment
         self._engine: NumpyRollout | None = None
 
     def predict(self, history: History, horizon: int, num_samples: int = 0, seed: int = 0) -> ForecastBatch:
@@ -99,7 +106,12 @@ class LearnedPredictor:
             else:
                 state = self._state(history).repeated(count + 1)
                 rollouts = rollout(self.net, state, horizon, self.dt, noise, self.noise_scale).double().numpy()
-        return forecast_from_samples(rollouts[1:], rollouts[0])
+        forecast = forecast_from_samples(rollouts[1:], rollouts[0])
+        if self.calibration is None:
+            return forecast
+        past = history_past(history, self.net.config.features.history)
+        covariances = self.calibration.apply_to_forecast(past, history.robot, forecast.covariances)
+        return ForecastBatch(forecast.means, covariances, forecast.samples)
 
     def predict_mean(self, history: History, horizon: int) -> np.ndarray:
         """Means (P, T, 2) of the noise-free rollout alone: the centre of the Monte-Carlo forecast, at the cost of
@@ -152,12 +164,14 @@ class GatPredictor(LearnedPredictor):
 
 
 def predictor_from_state(card: dict, state_dict: dict, stochastic: bool = False) -> LearnedPredictor:
-    """Rebuild a learned predictor from its model card and weights."""
+    """Rebuild a learned predictor from its model card and weights (a stochastic one with the card's covariance
+    calibration, if it has one)."""
     net = MotionNet(NetConfig.from_dict(card['network']))
     net.load_state_dict(state_dict)
     kind = GatPredictor if net.config.attention else MlpPredictor
     samples = card['num_samples'] if stochastic else 0
-    predictor = kind(net, card['dt'], samples, card['noise_scale'])
+    calibration = from_card(card) if stochastic else None
+    predictor = kind(net, card['dt'], samples, card['noise_scale'], calibration)
     if stochastic:
         predictor.name = ModelName(f'{kind.name}_stochastic')
     return predictor

@@ -1,0 +1,124 @@
+"""Forecast errors for the covariance calibration (``dynoslam calibrate``): simulated episodes run through the
+backend, and ETH/UCY scenes (ROS-free).
+
+Simulated: every episode is generated on the fly (``dataset.generate_episode``, the dataset's generator: the
+shipped model's validation seeds are not on this machine), run through the backend online (CVM prior, full
+sensing), and at every second step the forecaster's input is cut as the SLAM forecaster cuts it
+(``estimated.episode_windows``); the predictor forecasts all tracks with the calibration switched off, and the
+error of every track with a known true future is kept. ETH/UCY: every window of ``ethucy.windows``.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import sys
+import tempfile
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+from tqdm import tqdm
+
+from dynoslam_common.parallel import imap_episodes
+from dynoslam_predictor.calibration import ForecastErrors, nearest_distances
+from dynoslam_predictor.interface import History, Predictor, Trajectories
+from dynoslam_sim.sensors import SensorConfig
+
+
+def uncalibrated(predictor: Predictor) -> Predictor:
+    """``predictor`` with its covariance calibration switched off (the raw Monte-Carlo covariance)."""
+    if hasattr(predictor, 'calibration'):
+        predictor.calibration = None
+    return predictor
+
+
+def episode_errors(seed: int, model: str, weights: Path | None, samples: int, horizon: int) -> ForecastErrors:
+    """Errors of ``model``'s uncalibrated forecasts over one generated episode (backend estimates as input)."""
+    from dynoslam_experiments.dataset import episode_path, generate_episode, load_recording
+    from dynoslam_experiments.estimated import ExtractionConfig, episode_windows
+    from dynoslam_predictor.models import load_predictor
+
+    logging.getLogger('dynoslam_planner').setLevel(logging.ERROR)
+    predictor = uncalibrated(load_predictor(model, weights))
+    history_steps = predictor.net.config.features.history
+    agents, detections = generate_episode(seed)
+    with tempfile.TemporaryDirectory() as directory:
+        for name, table in (('agents', agents), ('detections', detections)):
+            path = episode_path(Path(directory), name, seed)
+            path.parent.mkdir(parents=True)
+            pq.write_table(table, path)
+        recording = load_recording(Path(directory), seed, SensorConfig())
+    config = ExtractionConfig(history=history_steps, horizon=horizon, dt=predictor.dt)
+    parts = []
+    for number, (past, future, robot) in enumerate(episode_windows(recording, config)):
+        forecast = predictor.predict(History(past, predictor.dt, robot), horizon, samples, 1000 * seed + number)
+        parts.append(ForecastErrors(future - forecast.means, forecast.covariances, predictor.dt, samples,
+                                    f'seed {seed}', past, nearest_distances(past, robot)))
+    if not parts:
+        return ForecastErrors(np.zeros((0, horizon, 2)), np.zeros((0, horizon, 2, 2)), predictor.dt, samples,
+                              f'seed {seed}', np.zeros((0, history_steps + 1, 2)), np.zeros(0))
+    return ForecastErrors.concatenate(parts)
+
+
+def simulated_errors(
+    model: str, seeds: Sequence[int], samples: int, horizon: int = 20, weights: Path | None = None,
+    workers: int = 1, cache: Path | None = None,
+) -> ForecastErrors:
+    """Errors of ``model``'s uncalibrated forecasts over the generated episodes ``seeds`` (progress on stderr).
+
+    With ``cache`` (a directory outside the repository) each episode's errors are kept there and reused.
+    """
+    job = functools.partial(_cached_episode, model=model, weights=weights, samples=samples, horizon=horizon,
+                            cache=cache)
+    parts = []
+    for part in tqdm(imap_episodes(job, seeds, workers), total=len(seeds), desc='episodes', file=sys.stderr):
+        parts.append(part)
+    merged = ForecastErrors.concatenate(parts)
+    return replace(merged, source=f'simulated seeds {_ranges(seeds)}')
+
+
+def _cached_episode(seed: int, model: str, weights: Path | None, samples: int, horizon: int, cache: Path | None):
+    if cache is None:
+        return episode_errors(seed, model, weights, samples, horizon)
+    path = cache / f'{model}_{samples}_{horizon}_{seed:05d}.npz'
+    if path.is_file():
+        return ForecastErrors.load(path)
+    errors = episode_errors(seed, model, weights, samples, horizon)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    errors.save(path)
+    return errors
+
+
+def scene_errors(
+    predictor: Predictor, scenes: Sequence[Trajectories], samples: int, seed: int = 0, stride: int = 1
+) -> ForecastErrors:
+    """Errors of ``predictor``'s forecasts of every ``stride``-th ETH/UCY window of ``scenes`` (evaluated
+    pedestrians only); the window at step t samples with ``seed`` + t (as ``dynoslam ethucy``)."""
+    from dynoslam_predictor.ethucy import PREDICTED, windows
+
+    parts = []
+    for traj in scenes:
+        for number, window in enumerate(windows(traj)):
+            if number % stride:
+                continue
+            forecast = predictor.predict(window.history, PREDICTED, samples, seed + window.step)
+            rows = window.evaluated
+            parts.append(ForecastErrors(
+                window.future - forecast.means[rows], forecast.covariances[rows], traj.dt, samples, '',
+                window.history.positions[rows], nearest_distances(window.history.positions, None)[rows],
+            ))
+    return ForecastErrors.concatenate(parts)
+
+
+def _ranges(seeds: Sequence[int]) -> str:
+    """'1980-2039' for consecutive seeds, else a comma list of ranges."""
+    seeds = sorted(seeds)
+    out, start = [], seeds[0]
+    for previous, current in zip(seeds, [*seeds[1:], None], strict=True):
+        if current != previous + 1:
+            out.append(str(start) if start == previous else f'{start}-{previous}')
+            start = current
+    return ', '.join(out)
