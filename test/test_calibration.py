@@ -223,3 +223,24 @@ def test_the_stochastic_predictor_publishes_the_calibrated_covariance(samples: i
     assert not np.allclose(calibrated.covariances, raw.covariances)
     reference = forecast_from_samples(raw.samples, raw.means)
     np.testing.assert_allclose(raw.covariances, reference.covariances)
+
+
+def test_radius_shape_and_verdicts_of_the_report() -> None:
+    from dynoslam_experiments.calibration_report import evaluate, goal_lines, radius_shape
+
+    rng = np.random.default_rng(9)
+    identity = np.broadcast_to(np.eye(2), (20000, 2, 2))
+    gaussian = radius_shape(squared_mahalanobis(rng.standard_normal((20000, 2)), identity))
+    assert gaussian.ratios == pytest.approx((4.0, 9.0), rel=0.06) and gaussian.attainable < 0.01
+    mixing = 3.0 / rng.chisquare(3.0, 20000)
+    errors, covariances = synthetic(rng, 20000, 1.0, 1.0, mixing)
+    heavy = radius_shape(squared_mahalanobis(errors[:, 0], covariances[:, 0]))
+    assert heavy.ratios[1] > 12.0 and heavy.attainable > 0.03
+    calibrated = ForecastErrors(*synthetic(rng, 5000, 1.0, 1.0), DT, 32, 'gaussian')
+    result = evaluate('gaussian', calibrated, CovarianceCalibration.identity(STEPS, DT), {'0.2s': 2})
+    assert all(result.horizons[0].met().values())
+    assert all(line.endswith('**met**') for line in goal_lines(result))
+    off = CovarianceCalibration(np.full(STEPS, 4.0), np.full(STEPS, 4.0), np.zeros((STEPS, 0)),
+                                np.zeros((STEPS, 0)), np.ones((STEPS, 0)), DT, ())
+    result = evaluate('too wide', calibrated, off, {'0.2s': 2})
+    assert not result.horizons[0].met()[1] and '**not met**' in goal_lines(result)[0]

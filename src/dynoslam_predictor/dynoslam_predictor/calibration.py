@@ -362,27 +362,32 @@ class FitConfig:
     """How :func:`fit` chooses the parameters."""
 
     context: bool = True  # fit the log-linear context scale (else only the per-step eigenvalue factors)
+    axes: bool = True  # separate factors for the major and minor axis (else one scale of the whole ellipse)
     ridge: float = 1.0  # L2 penalty of the context regression (in forecasts: its weight against the data)
     grid: tuple[float, float, int] = (-6.0, 6.0, 97)  # log2 common factors tried: from, to, count (then refined)
     refinements: int = 3
     levels: tuple[int, ...] = LEVELS
-    weights: tuple[float, ...] = (1.0, 1.0, 1.0)  # of each level's squared coverage error
+    weights: tuple[float, ...] = (1.0, 1.0, 1.0)  # of each level's coverage error
 
 
 def _coverage_loss(along2: np.ndarray, across2: np.ndarray, major: float, minor: float, config: FitConfig) -> float:
+    """The largest weighted |coverage - ideal| over the levels (the goal's measure), ties broken by the sum of
+    squares: where no scale meets every level, the one closest to meeting all of them."""
     d2 = along2 / major + across2 / minor
-    return sum(w * (np.mean(d2 <= k * k) - IDEAL[k]) ** 2 for k, w in zip(config.levels, config.weights, strict=True))
+    misses = [w * abs(np.mean(d2 <= k * k) - IDEAL[k]) for k, w in zip(config.levels, config.weights, strict=True)]
+    return max(misses) + 1e-3 * sum(m * m for m in misses)
 
 
 def fit_axes(along2: np.ndarray, across2: np.ndarray, config: FitConfig = FitConfig()) -> tuple[float, float]:
     """Factors (major, minor) on the eigenvalues from the squared whitened error components along the major and
     minor axis: their ratio from the components' medians (each is chi-square(1) times its factor for Gaussian
-    errors; medians, as the tails are heavy), the common factor minimising the weighted squared coverage errors
+    errors; medians, as the tails are heavy), the common factor minimising the largest weighted coverage error
     at ``config.levels`` (a 1-D grid in log2, refined around the best point: coverage is a step function).
     """
-    median = CHI2_1_MEDIAN
-    ratio_major = max(float(np.median(along2)), 1e-12) / median
-    ratio_minor = max(float(np.median(across2)), 1e-12) / median
+    ratio_major = ratio_minor = 1.0
+    if config.axes:
+        ratio_major = max(float(np.median(along2)), 1e-12) / CHI2_1_MEDIAN
+        ratio_minor = max(float(np.median(across2)), 1e-12) / CHI2_1_MEDIAN
     low, high, count = config.grid
     axis = np.linspace(low, high, count)
     width, best = (high - low) / (count - 1), 0.0
@@ -410,7 +415,8 @@ def fit(errors: ForecastErrors, config: FitConfig = FitConfig(), provenance: Pro
 
     Context scale: least squares of log d² on the standardised features (ridge ``config.ridge``): the slope of
     log d² is the log scale's, whatever the shape of d²'s distribution (heavy tails do not pull it as they pull
-    a likelihood fit). Then the eigenvalue factors by coverage at ``config.levels`` of the context-scaled d².
+    a likelihood fit). Then the eigenvalue factors by coverage at ``config.levels`` of the context-scaled d²
+    (``fit_axes``).
     """
     steps = errors.errors.shape[1]
     use_context = config.context and errors.past is not None

@@ -1,0 +1,190 @@
+"""Before/after scores of a covariance calibration on held-out forecasts, the radius distribution, the pages of
+``dynoslam calibrate --write`` and its reliability diagram (ROS-free)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from dynoslam_predictor.calibration import (
+    IDEAL,
+    LEVELS,
+    NOMINAL_GRID,
+    TOLERANCE,
+    CovarianceCalibration,
+    ForecastErrors,
+    StepScores,
+    calibrated_covariances,
+    reliability,
+    squared_mahalanobis,
+    step_scores,
+)
+
+QUANTILE_LEVELS = tuple(IDEAL[k] for k in LEVELS)
+SIGMA = '\N{GREEK SMALL LETTER SIGMA}'
+
+
+@dataclass(frozen=True)
+class RadiusShape:
+    """Shape of the squared Mahalanobis distances' distribution, free of its scale.
+
+    ``ratios`` are the quantiles of d² at the 2- and 3-sigma ideal coverages over the quantile at the 1-sigma one
+    (a Gaussian, i.e. a Rayleigh radius: 4 and 9). ``attainable`` is the smallest max_k |coverage_k - ideal_k|
+    that any further scale of every ellipse could reach: one Gaussian ellipse scale cannot do better.
+    """
+
+    ratios: tuple[float, float]
+    attainable: float
+
+
+def radius_shape(d2: np.ndarray) -> RadiusShape:
+    q = np.quantile(d2, QUANTILE_LEVELS)
+    ordered = np.sort(d2)
+    grid = np.exp(np.linspace(-6.0, 6.0, 2401))
+    worst = [
+        max(abs(np.searchsorted(ordered, k * k * s, side='right') / len(d2) - IDEAL[k]) for k in LEVELS)
+        for s in grid
+    ]
+    return RadiusShape((float(q[1] / q[0]), float(q[2] / q[0])), float(min(worst)))
+
+
+@dataclass(frozen=True)
+class HorizonResult:
+    """One forecast step, before and after calibration."""
+
+    label: str  # '1.0s'
+    step: int
+    before: StepScores
+    after: StepScores
+    shape_before: RadiusShape
+    shape_after: RadiusShape
+    reliability_before: np.ndarray  # (len(NOMINAL_GRID),) observed coverage of each nominal level
+    reliability_after: np.ndarray
+
+    def met(self) -> dict[int, bool]:
+        return self.after.met()
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """Scores of one held-out set (a simulated seed range, or one ETH/UCY fold)."""
+
+    name: str
+    forecasts: int
+    horizons: tuple[HorizonResult, ...]
+
+
+def evaluate(name: str, test: ForecastErrors, calibration: CovarianceCalibration, steps: Mapping[str, int]
+             ) -> CalibrationResult:
+    """Before/after scores of ``calibration`` on the held-out ``test`` forecasts at ``steps`` (label -> step)."""
+    after = calibrated_covariances(test, calibration)
+    horizons = []
+    for label, step in steps.items():
+        errors, covariances = test.errors[:, step - 1], test.covariances[:, step - 1]
+        known = np.isfinite(errors).all(axis=1)
+        e, raw, new = errors[known], covariances[known], after[known, step - 1]
+        d2_raw, d2_new = squared_mahalanobis(e, raw), squared_mahalanobis(e, new)
+        horizons.append(HorizonResult(label, step, step_scores(e, raw), step_scores(e, new), radius_shape(d2_raw),
+                                      radius_shape(d2_new), reliability(d2_raw), reliability(d2_new)))
+    return CalibrationResult(name, len(test.errors), tuple(horizons))
+
+
+def mean_result(name: str, results: Sequence[CalibrationResult]) -> CalibrationResult:
+    """Fold average: every score the mean over ``results`` (ETH/UCY's convention)."""
+
+    def mean_scores(items: list[StepScores]) -> StepScores:
+        return StepScores(sum(s.forecasts for s in items), {k: float(np.mean([s.coverage[k] for s in items]))
+                                                              for k in LEVELS},
+                          float(np.mean([s.nll for s in items])), float(np.mean([s.energy for s in items])))
+
+    def mean_shape(items: list[RadiusShape]) -> RadiusShape:
+        return RadiusShape(tuple(float(np.mean([s.ratios[i] for s in items])) for i in range(2)),
+                           float(np.mean([s.attainable for s in items])))
+
+    horizons = []
+    for index, first in enumerate(results[0].horizons):
+        rows = [r.horizons[index] for r in results]
+        horizons.append(HorizonResult(first.label, first.step, mean_scores([h.before for h in rows]),
+                                      mean_scores([h.after for h in rows]),
+                                      mean_shape([h.shape_before for h in rows]),
+                                      mean_shape([h.shape_after for h in rows]),
+                                      np.mean([h.reliability_before for h in rows], axis=0),
+                                      np.mean([h.reliability_after for h in rows], axis=0)))
+    return CalibrationResult(name, sum(r.forecasts for r in results), tuple(horizons))
+
+
+def _percent(value: float) -> str:
+    return f'{100 * value:.1f} %'
+
+
+def verdict(met: bool) -> str:
+    return 'met' if met else 'not met'
+
+
+def goal_lines(result: CalibrationResult) -> list[str]:
+    """One line per level and horizon: the calibrated coverage, the ideal, the verdict (±TOLERANCE)."""
+    lines = []
+    for horizon in result.horizons:
+        for k, ok in horizon.met().items():
+            lines.append(
+                f'- {k}{SIGMA} coverage at {horizon.label} within ±{100 * TOLERANCE:.0f} points of '
+                f'{_percent(IDEAL[k])}: {_percent(horizon.after.coverage[k])} → **{verdict(ok)}**'
+            )
+    return lines
+
+
+def table(results: Sequence[CalibrationResult]) -> list[str]:
+    """Markdown rows: per result and horizon, coverage at every level, NLL and energy score before → after."""
+    levels = ' | '.join(f'{k}{SIGMA} ({_percent(IDEAL[k])})' for k in LEVELS)
+    header = f'| set | horizon | {levels} | NLL [nats] | energy score [m] |'
+    lines = [header, '|---' * (4 + len(LEVELS)) + '|']
+    for result in results:
+        for h in result.horizons:
+            cells = [f'{_percent(h.before.coverage[k])} → {_percent(h.after.coverage[k])}' for k in LEVELS]
+            lines.append(
+                f'| {result.name} | {h.label} | {" | ".join(cells)} | {h.before.nll:.3f} → {h.after.nll:.3f} | '
+                f'{h.before.energy:.4f} → {h.after.energy:.4f} |'
+            )
+    return lines
+
+
+def shape_table(results: Sequence[CalibrationResult]) -> list[str]:
+    """Markdown rows: quantile ratios of d² (Gaussian: 4 and 9) and the best attainable max coverage error."""
+    lines = [
+        '| set | horizon | q(86.5 %) / q(39.3 %) | q(98.9 %) / q(39.3 %) | best max error of one more scale |',
+        '|---|---|---|---|---|',
+    ]
+    for result in results:
+        for h in result.horizons:
+            b, a = h.shape_before, h.shape_after
+            lines.append(
+                f'| {result.name} | {h.label} | {b.ratios[0]:.2f} → {a.ratios[0]:.2f} | {b.ratios[1]:.1f} → '
+                f'{a.ratios[1]:.1f} | {100 * b.attainable:.1f} → {100 * a.attainable:.1f} points |'
+            )
+    return lines
+
+
+def reliability_figure(path, curves: Mapping[str, tuple[np.ndarray, np.ndarray]], title: str) -> None:
+    """Observed against nominal coverage over levels (NOMINAL_GRID), before (dashed) and after, per set."""
+    import matplotlib
+
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    figure, ax = plt.subplots(figsize=(5.2, 5.0))
+    ax.plot([0, 1], [0, 1], color='0.6', linewidth=1.0, label='ideal')
+    for number, (label, (before, after)) in enumerate(curves.items()):
+        color = f'C{number}'
+        ax.plot(NOMINAL_GRID, before, '--', color=color, linewidth=1.5, label=f'{label}, before')
+        ax.plot(NOMINAL_GRID, after, '-', color=color, linewidth=2.0, label=f'{label}, calibrated')
+    for k in LEVELS:
+        ax.axvline(IDEAL[k], color='0.85', linewidth=0.8, zorder=0)
+        ax.text(IDEAL[k], 0.02, f' {k}{SIGMA}', color='0.4', fontsize=8)
+    ax.set(xlim=(0, 1), ylim=(0, 1), xlabel='nominal coverage of the ellipse', ylabel='observed coverage',
+           aspect='equal', title=title)
+    ax.legend(fontsize=7, loc='upper left')
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
+    plt.close(figure)
