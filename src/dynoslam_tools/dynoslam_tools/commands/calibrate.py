@@ -153,7 +153,7 @@ def _ethucy(args: argparse.Namespace) -> tuple[list, list[str], dict]:
 
         print(f'[calibrate] fold {fold}: calibration on {len(spec.val)} val files', file=sys.stderr)
         calibration_errors = errors('val', spec.val, args.stride)
-        provenance = Provenance(f'ETH/UCY fold {fold}, val files (every {args.stride}th window)', ', '.join(spec.val),
+        provenance = Provenance(f'ETH/UCY fold {fold}, val files (one window in {args.stride})', ', '.join(spec.val),
                                 _command(args), git_commit(), args.samples, len(calibration_errors.errors))
         calibration = fit(calibration_errors, fit_config(args.method), provenance)
         card_path = weights_dir(fold) / 'gat.json' if args.model == 'gat_stochastic' else weights_dir(fold) / 'mlp.json'
@@ -167,8 +167,8 @@ def _ethucy(args: argparse.Namespace) -> tuple[list, list[str], dict]:
                 per_method.setdefault(method, []).append(
                     evaluate(fold, test, fit(calibration_errors, fit_config(method)), ETHUCY_STEPS))
         notes.append(f'{fold}: calibrated on {len(calibration_errors.errors)} forecasts of {", ".join(spec.val)} '
-                     f'(every {args.stride}th window); tested on {len(test.errors)} of {", ".join(spec.test)} '
-                     f'(every {args.test_stride}th window).')
+                     f'(one window in {args.stride}); tested on {len(test.errors)} of {", ".join(spec.test)} '
+                     f'(one window in {args.test_stride}).')
     average = mean_result('average', results)
     if args.compare:
         args.comparison = [(method, mean_result('average', items)) for method, items in per_method.items()]
