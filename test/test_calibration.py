@@ -244,3 +244,14 @@ def test_radius_shape_and_verdicts_of_the_report() -> None:
                                 np.zeros((STEPS, 0)), np.ones((STEPS, 0)), DT, ())
     result = evaluate('too wide', calibrated, off, {'0.2s': 2})
     assert not result.horizons[0].met()[1] and '**not met**' in goal_lines(result)[0]
+
+
+def test_the_calibrate_command_records_a_reproducible_command_and_maps_methods(monkeypatch) -> None:
+    from dynoslam_tools.commands import calibrate
+
+    monkeypatch.setattr('sys.argv', ['dynoslam', 'calibrate', '--data', 'sim', '--cache', '/elsewhere', '--save'])
+    assert calibrate._command(None) == 'dynoslam calibrate --data sim --save'  # the cache changes nothing
+    assert calibrate._seed_range('1980-1983') == [1980, 1981, 1982, 1983]
+    configs = {method: calibrate.fit_config(method) for method in calibrate.METHODS}
+    assert [(c.axes, c.context) for c in configs.values()] == [(False, False), (True, False), (False, True),
+                                                                (True, True)]

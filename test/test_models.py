@@ -12,7 +12,14 @@ from dynoslam_experiments.bench_predictor import synthetic_history
 from dynoslam_predictor.evaluation import Windows
 from dynoslam_predictor.features import state_from_positions
 from dynoslam_predictor.interface import History, Trajectories
-from dynoslam_predictor.models import WEIGHTS_DIR, CvmPredictor, GatPredictor, MlpPredictor, load_predictor
+from dynoslam_predictor.models import (
+    WEIGHTS_DIR,
+    CvmPredictor,
+    GatPredictor,
+    MlpPredictor,
+    history_past,
+    load_predictor,
+)
 from dynoslam_predictor.network import rollout
 
 torch.set_num_threads(1)
@@ -105,11 +112,14 @@ def test_covariances_are_symmetric_psd_and_seeded() -> None:
     assert np.linalg.eigvalsh(forecast.covariances).min() > -1e-12
     np.testing.assert_allclose(forecast.means, stochastic.predict(history, 20, 0).means, atol=1e-5)  # noise-free
     offsets = forecast.samples - forecast.means
-    np.testing.assert_allclose(forecast.covariances[..., 0, 1], (offsets[..., 0] * offsets[..., 1]).mean(axis=0))
+    second_moment = np.einsum('npti,nptj->ptij', offsets, offsets) / len(offsets)
+    assert stochastic.calibration is not None  # the shipped card's, applied to the samples' second moment
+    expected = stochastic.calibration.apply_to_forecast(history_past(history, 5), history.robot, second_moment)
+    np.testing.assert_allclose(forecast.covariances, expected, rtol=1e-9, atol=1e-15)
     np.testing.assert_array_equal(stochastic.predict(history, 20, 32, seed=3).samples, forecast.samples)
     assert not np.array_equal(stochastic.predict(history, 20, 32, seed=4).samples, forecast.samples)
-    variance = forecast.covariances[..., 0, 0] + forecast.covariances[..., 1, 1]
-    assert (np.diff(variance.mean(axis=0)) > 0).all()  # uncertainty grows with the horizon
+    variance = second_moment[..., 0, 0] + second_moment[..., 1, 1]
+    assert (np.diff(variance.mean(axis=0)) > 0).all()  # the rollouts' spread grows with the horizon
 
 
 def test_mlp_ignores_neighbours_and_the_gat_does_not(gat: GatPredictor) -> None:
