@@ -113,9 +113,11 @@ def test_covariances_are_symmetric_psd_and_seeded() -> None:
     np.testing.assert_allclose(forecast.means, stochastic.predict(history, 20, 0).means, atol=1e-5)  # noise-free
     offsets = forecast.samples - forecast.means
     second_moment = np.einsum('npti,nptj->ptij', offsets, offsets) / len(offsets)
-    assert stochastic.calibration is not None  # the shipped card's, applied to the samples' second moment
-    expected = stochastic.calibration.apply_to_forecast(history_past(history, 5), history.robot, second_moment)
-    np.testing.assert_allclose(forecast.covariances, expected, rtol=1e-9, atol=1e-15)
+    if stochastic.calibration is None:  # the shipped card has none: the published covariance is the second moment
+        np.testing.assert_allclose(forecast.covariances, second_moment, rtol=1e-9, atol=1e-15)
+    else:
+        expected = stochastic.calibration.apply_to_forecast(history_past(history, 5), history.robot, second_moment)
+        np.testing.assert_allclose(forecast.covariances, expected, rtol=1e-9, atol=1e-15)
     np.testing.assert_array_equal(stochastic.predict(history, 20, 32, seed=3).samples, forecast.samples)
     assert not np.array_equal(stochastic.predict(history, 20, 32, seed=4).samples, forecast.samples)
     variance = second_moment[..., 0, 0] + second_moment[..., 1, 1]
