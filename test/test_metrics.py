@@ -14,6 +14,7 @@ from dynoslam_common.metrics import (
     align_se2,
     ate,
     average_nees_bounds,
+    clustered_nees_bounds,
     coverage_and_nll,
     mean_confidence_interval,
     mean_interval,
@@ -279,3 +280,36 @@ def test_mean_interval_counts_the_values() -> None:
 def test_mean_confidence_interval_degenerate() -> None:
     assert mean_confidence_interval([2.5, math.nan]) == (2.5, 2.5, 2.5)
     assert all(math.isnan(value) for value in mean_confidence_interval([]))
+
+
+def _random_walk_nees(rng: np.random.Generator, episodes: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per-episode NEES sums and counts of a consistent dead reckoning: a 3-D random walk of unit steps whose
+    covariance at step k is k I (the values of one episode strongly correlated, the episodes independent)."""
+    lengths = rng.integers(steps // 2, steps + 1, episodes)
+    sums = np.empty(episodes)
+    for episode, length in enumerate(lengths):
+        errors = np.cumsum(rng.standard_normal((length, 3)), axis=0)
+        sums[episode] = np.sum(np.sum(errors**2, axis=1) / np.arange(1, length + 1))
+    return sums, lengths
+
+
+def test_clustered_nees_bounds_cover_a_consistent_random_walk_where_independent_bounds_do_not() -> None:
+    rng = np.random.default_rng(11)
+    trials, clustered_hits, independent_hits = 300, 0, 0
+    for _ in range(trials):
+        sums, counts = _random_walk_nees(rng, 40, 60)
+        pooled = sums.sum() / counts.sum()
+        low, high = clustered_nees_bounds(3, sums, counts)
+        clustered_hits += low <= pooled <= high
+        low, high = average_nees_bounds(3, int(counts.sum()))
+        independent_hits += low <= pooled <= high
+    assert 0.91 <= clustered_hits / trials <= 0.98  # nominal 95 %
+    assert independent_hits / trials < 0.6  # the values of an episode are not independent
+
+
+def test_clustered_nees_bounds_hand_case_and_bad_input() -> None:
+    # two clusters, pooled (6 + 2) / (2 + 2) = 2; residuals 6 - 4 = 2, 2 - 4 = -2: SE = sqrt(8 / 2) / 2 = 1
+    t = 12.706204736  # Student-t 97.5 % with 1 dof
+    assert clustered_nees_bounds(2, [6.0, 2.0], [2, 2]) == pytest.approx((2.0 - t, 2.0 + t), rel=1e-6)
+    with pytest.raises(ValueError):
+        clustered_nees_bounds(2, [1.0, 2.0], [1, 0])  # one cluster with values

@@ -209,6 +209,32 @@ def average_nees_bounds(dof: int, count: int, confidence: float = 0.95) -> tuple
     return float(low) / count, float(high) / count
 
 
+def clustered_nees_bounds(
+    dof: int, sums: Sequence[float], counts: Sequence[int], confidence: float = 0.95
+) -> tuple[float, float]:
+    """Two-sided bounds of a consistent estimator's pooled mean NEES sum(sums) / sum(counts) when only the
+    clusters (episodes) are independent, not the values inside one: dof -/+ t * SE, with SE the ratio
+    estimator's standard error over the clusters (the spread of each cluster's sum around the pooled mean
+    times its count) and Student-t with one less than the number of clusters.
+
+    The values of one episode are not independent (a pose error is a random walk between corrections; every
+    pedestrian of a step shares the robot's error), so ``average_nees_bounds`` of all of them is far too
+    tight: measured on 300 held-out episodes (CVM, no posts), the robot's pooled 2.87 lies outside those
+    bounds [2.967, 3.033] but inside these [2.80, 3.20]. The clusters must be ≥ 2 and have values.
+    """
+    sums_arr, counts_arr = np.asarray(sums, dtype=float), np.asarray(counts, dtype=float)
+    kept = counts_arr > 0
+    sums_arr, counts_arr = sums_arr[kept], counts_arr[kept]
+    clusters = len(counts_arr)
+    if dof < 1 or clusters < 2 or not 0.0 < confidence < 1.0:
+        raise ValueError('need dof >= 1, two or more clusters with values and 0 < confidence < 1')
+    pooled = sums_arr.sum() / counts_arr.sum()
+    residuals = sums_arr - pooled * counts_arr
+    se = math.sqrt(float(np.sum(residuals**2)) / (clusters * (clusters - 1))) / float(counts_arr.mean())
+    half = float(stats.t.ppf((1.0 + confidence) / 2.0, clusters - 1)) * se
+    return dof - half, dof + half
+
+
 def mean_confidence_interval(values: Sequence[float], confidence: float = 0.95) -> tuple[float, float, float]:
     """(mean, low, high) with a Student-t interval over the non-NaN values; low = high = mean for < 2 values."""
     data = np.asarray(values, dtype=float)

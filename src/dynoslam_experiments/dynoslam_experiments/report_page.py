@@ -46,7 +46,14 @@ from dynoslam_experiments.report_runs import (
     ReportResults,
 )
 from dynoslam_experiments.run_results import ClosedLoopRun
-from dynoslam_experiments.slam_evaluation import HORIZONS, AccuracySummary, BackendSummary, Horizon, NeesSummary
+from dynoslam_experiments.slam_evaluation import (
+    HORIZONS,
+    AccuracySummary,
+    BackendSummary,
+    Consistency,
+    Horizon,
+    NeesSummary,
+)
 
 Metric = Callable[[BackendSummary], MeanInterval | None]
 """Picks one mean with its interval out of a backend summary (None: not measured)."""
@@ -144,20 +151,9 @@ def _calibration_table(results: ReportResults) -> str:
     return _table(header, rows)
 
 
-class Consistency(enum.StrEnum):
-    """A pooled NEES against the chi-square bounds of a consistent estimator's."""
-
-    CONSISTENT = 'consistent'
-    OVERCONFIDENT = 'overconfident'  # above the upper bound: errors larger than the covariance says
-    UNDERCONFIDENT = 'underconfident'
-
-
 def nees_verdict(nees: NeesSummary) -> Consistency:
-    low, high = nees.bounds95
-    return (
-        Consistency.OVERCONFIDENT if nees.pooled > high
-        else Consistency.UNDERCONFIDENT if nees.pooled < low else Consistency.CONSISTENT
-    )
+    """The pooled NEES against its bounds (computed with the summary)."""
+    return nees.verdict
 
 
 def _nees_cells(nees: NeesSummary | None, dof: int) -> list[str]:
@@ -186,12 +182,13 @@ def _nees_table(results: ReportResults) -> str:
 
 NEES_EXPLANATION = (
     'NEES = eᵀ Σ⁻¹ e of the filtered estimate\'s error e against its own covariance Σ, at every step (robot pose, '
-    '3 dof) and every detected pedestrian-step (position, 2 dof). For a consistent estimator its mean is the '
-    'number of degrees of freedom; the bounds are the two-sided 95 % chi-square interval of the mean of that many '
-    'independent values. Pooled over thousands of values the bounds are tight, and the values of one track are '
-    'correlated in time, so the bounds are optimistic: read the verdict as the direction and the ratio to the '
-    'dof as the size. Above the bound the covariance is too small for the errors (overconfident): a planner '
-    'keeping the ellipses clear keeps too little clearance. Shown as measured; the cause is not addressed here.'
+    '3 dof, error in the pose\'s tangent frame like its covariance) and every detected pedestrian-step (position, '
+    '2 dof). For a consistent estimator its mean is the number of degrees of freedom. The values of one episode '
+    'are correlated (a pose error drifts between corrections; the pedestrians of a step share the robot\'s '
+    'error), so the bounds take the episodes as the independent samples: dof ± t · SE with SE the standard error '
+    'of the pooled mean over episodes (the chi-square bounds of all values as if independent would be several '
+    'times too tight). Above the bound the covariance is too small for the errors (overconfident): a planner '
+    'keeping the ellipses clear keeps too little clearance.'
 )
 
 

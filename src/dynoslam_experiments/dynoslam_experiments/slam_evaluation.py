@@ -217,20 +217,52 @@ class CalibrationSummary:
     nll: MeanInterval
 
 
+class Consistency(enum.StrEnum):
+    """A pooled NEES against the bounds of a consistent estimator's."""
+
+    CONSISTENT = 'consistent'
+    OVERCONFIDENT = 'overconfident'  # above the upper bound: errors larger than the covariance says
+    UNDERCONFIDENT = 'underconfident'  # below the lower bound: the covariance is larger than the errors
+
+
 @dataclass(frozen=True)
 class NeesSummary:
-    """A NEES over episodes: the mean of the per-episode means, and the pooled mean with its chi-square bounds."""
+    """A NEES over episodes: the mean of the per-episode means, and the pooled mean with the 95 % bounds a
+    consistent estimator's pooled mean lies in.
+
+    The bounds take the episodes as the independent samples (``metrics.clustered_nees_bounds``): the values
+    of one episode are correlated (a pose error drifts between corrections, the pedestrians of a step share
+    the robot's error), so the chi-square bounds of all values as if independent (``independent_bounds95``,
+    kept for comparison) are far too tight: with 300 held-out episodes the robot's (CVM, no posts) are
+    [2.967, 3.033] and the clustered ones [2.80, 3.20]. With fewer than two episodes the independent ones are
+    all there is.
+    """
 
     per_episode: MeanInterval
     pooled: float
-    bounds95: tuple[float, float]  # of the pooled mean if the estimator is consistent
+    bounds95: tuple[float, float]  # of the pooled mean if the estimator is consistent (episodes independent)
     count: int  # NEES values pooled
+    independent_bounds95: tuple[float, float] | None = None  # chi-square, as if every value were independent
+    episodes: int = 0  # with a value
+    verdict: Consistency = field(init=False)  # the pooled mean against ``bounds95``
+
+    def __post_init__(self) -> None:
+        low, high = self.bounds95
+        verdict = (
+            Consistency.OVERCONFIDENT if self.pooled > high
+            else Consistency.UNDERCONFIDENT if self.pooled < low else Consistency.CONSISTENT
+        )
+        object.__setattr__(self, 'verdict', verdict)
 
     @classmethod
     def of(cls, means: Sequence[float], counts: Sequence[int], dof: int) -> NeesSummary:
         total = sum(counts)
-        pooled = float(np.nansum([m * c for m, c in zip(means, counts, strict=True)]) / total)
-        return cls(mean_interval(means), pooled, metrics.average_nees_bounds(dof, total), total)
+        sums = [m * c if c else 0.0 for m, c in zip(means, counts, strict=True)]
+        pooled = float(np.sum(sums) / total)
+        independent = metrics.average_nees_bounds(dof, total)
+        episodes = sum(1 for c in counts if c)
+        bounds = metrics.clustered_nees_bounds(dof, sums, counts) if episodes >= 2 else independent
+        return cls(mean_interval(means), pooled, bounds, total, independent, episodes)
 
 
 @dataclass(frozen=True)

@@ -281,6 +281,8 @@ def _summary_rows(summary: dict[str, Any], prefix: str = '') -> list[str]:
             rows += _summary_rows(value, f'{name}.')
         elif isinstance(value, float):
             rows.append(f'| {name} | {value:.4f} | |')
+        elif isinstance(value, str):  # a verdict computed from the numbers
+            rows.append(f'| {name} | {value} | |')
         elif isinstance(value, list) and len(value) == 2 and all(isinstance(v, float) for v in value):
             rows.append(f'| {name} | | [{value[0]:.4f}, {value[1]:.4f}] |')
     return rows
