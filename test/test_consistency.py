@@ -1,0 +1,72 @@
+"""Consistency of the backend's covariances: dead reckoning against the simulator's odometry noise, and the
+frame of the robot error the evaluation's NEES uses (the covariance is in the pose's tangent frame)."""
+
+from __future__ import annotations
+
+import math
+
+import gtsam
+import numpy as np
+
+from dynoslam_backend.graph import BackendConfig
+from dynoslam_backend.inputs import DetectionsInput, OdometryInput, StepInput
+from dynoslam_backend.slam import DynamicSlam
+from dynoslam_common import metrics
+from dynoslam_experiments.slam_evaluation import _pose_error
+from dynoslam_sim.robot import UnicycleRobot
+from dynoslam_sim.sensors import SensorConfig, Sensors
+
+TICK_NS = 100_000_000  # the simulator's 10 Hz
+PHYSICS_STEPS = 10  # of 0.01 s per tick, as the simulation integrates
+
+
+def _dead_reckoning_nees(realisation: int, steps: int, config: BackendConfig, std_scale: float = 1.0) -> float:
+    """The robot NEES at the last of ``steps`` ticks of odometry only (no detection), the robot driving a
+    curve as the simulator does (Euler steps of 0.01 s) and the odometry drawn by the simulator's sensor,
+    its sigmas told to the backend times ``std_scale``."""
+    sensors = Sensors(SensorConfig(), np.random.default_rng([realisation, 7]))
+    robot = UnicycleRobot(1.0, -2.0, 0.3)
+    slam = DynamicSlam(config, (robot.x, robot.y, robot.heading))
+    estimate = slam.update(StepInput(0, None, DetectionsInput.empty()))
+    for tick in range(1, steps + 1):
+        robot.speed, robot.angular_speed = 1.0, 0.6 * math.sin(0.1 * tick)
+        for _ in range(PHYSICS_STEPS):
+            robot.step(0.01)
+        odometry = sensors.odometry(robot.speed, robot.angular_speed)
+        stds = odometry.speed_std * std_scale, odometry.angular_speed_std * std_scale
+        measured = OdometryInput(odometry.speed, odometry.angular_speed, *stds)
+        estimate = slam.update(StepInput(tick * TICK_NS, measured, DetectionsInput.empty()))
+    error = _pose_error(estimate.robot_pose, (robot.x, robot.y, robot.heading))
+    return float(metrics.nees(error[None], estimate.robot_covariance[None])[0])
+
+
+def test_dead_reckoning_is_consistent_with_the_simulated_odometry_across_a_rebuild() -> None:
+    # Independent noise realisations of one drive: the mean of their last-step NEES is a mean of independent
+    # chi-square(3) values if the backend's odometry model is the simulator's. 45 ticks pass a rebuild of the
+    # window (W + R = 40), so the marginal kept of the older steps is checked too.
+    config = BackendConfig()
+    values = [_dead_reckoning_nees(realisation, 45, config) for realisation in range(120)]
+    low, high = metrics.average_nees_bounds(3, len(values))
+    assert low <= np.mean(values) <= high, (np.mean(values), (low, high))
+    # an odometry noise understated by a third is caught (about 2.25 times the NEES)
+    understated = [_dead_reckoning_nees(realisation, 45, config, 2.0 / 3.0) for realisation in range(60)]
+    assert np.mean(understated) > metrics.average_nees_bounds(3, len(understated))[1]
+
+
+def test_robot_error_is_in_the_pose_tangent_frame() -> None:
+    # estimate facing +y (heading 90 deg); the truth 0.1 m further along world +y = 0.1 m ahead in the body frame
+    error = _pose_error(np.array([2.0, 1.0, math.pi / 2]), (2.0, 1.1, math.pi / 2))
+    np.testing.assert_allclose(error, [0.1, 0.0, 0.0], atol=1e-12)
+    # a covariance long in the body x (along the heading): the error along it is 1 sigma, across it 10 sigma
+    covariance = np.diag([0.1**2, 0.01**2, 0.01**2])
+    assert math.isclose(metrics.nees(error[None], covariance[None])[0], 1.0)
+    across = _pose_error(np.array([2.0, 1.0, math.pi / 2]), (2.1, 1.0, math.pi / 2))  # world +x = body -y
+    np.testing.assert_allclose(across, [0.0, -0.1, 0.0], atol=1e-12)
+    assert math.isclose(metrics.nees(across[None], covariance[None])[0], 100.0)
+    # the marginal GTSAM gives is in that frame: a prior with a body-x sigma on a pose facing +y
+    graph = gtsam.NonlinearFactorGraph()
+    pose = gtsam.Pose2(2.0, 1.0, math.pi / 2)
+    graph.add(gtsam.PriorFactorPose2(1, pose, gtsam.noiseModel.Diagonal.Sigmas(np.array([0.1, 0.01, 0.01]))))
+    values = gtsam.Values()
+    values.insert(1, pose)
+    np.testing.assert_allclose(gtsam.Marginals(graph, values).marginalCovariance(1), covariance, atol=1e-12)
