@@ -50,7 +50,18 @@ class BackendConfig:
     window_steps: int = 20  # sliding window (2 s at 10 Hz); the online smoother keeps W to W + rebuild_period
     rebuild_period: int = 20  # online: steps between two rebuilds of the smoother over the newest W steps
     motion_prior: MotionPrior = MotionPrior.CVM
-    acceleration_std: float = 1.5  # CVM white-noise acceleration [m/s^2]
+    acceleration_std: float = 1.5
+    """CVM prior's white-noise acceleration [m/s^2]: v_i - v_{i-1} ~ N(0, (acceleration_std dt)^2 I).
+
+    Checked against HSFM's own motion (true trajectories of training seeds 0-199, 115k steps): the
+    interval-mean velocities change by 0.123 m/s rms per axis and 0.1 s step, i.e. 1.23 m/s^2, with heavy
+    tails (kurtosis 29: starts from rest, waypoints, avoidance). Measured online on held-out seeds 6000-6099
+    without posts, 1.5 gives a consistent pedestrian NEES 2.04 [bounds 1.80, 2.20] and LM RMSE 0.1276 m, the
+    second-moment fit 1.23 gives 2.15 [1.80, 2.20] and 0.1281 m: 1.5 stays. In density terms (q = a^2 dt)
+    this is 0.225 m^2/s^3 at 10 Hz, below the forecasts' ``CVM_ACCELERATION_DENSITY`` 0.3, which is fitted
+    at 1-2 s (HSFM accelerations are correlated over about a relaxation time, so a constant-velocity
+    model's best q grows with the horizon: 0.17-0.23 at 0.1 s, 0.32 at 1 s, 0.27 at 2 s from the truth).
+    """
     kinematic_std: float = 1e-3  # CVM p_i = p_{i-1} + v_i dt [m]
     odometry_lateral_std: float = 1e-3  # floor for the unicycle's lateral motion [m]
     huber_k: float = 0.0  # > 0: Huber-robust detections with this threshold (in sigmas)

@@ -18,7 +18,11 @@ CVM_ACCELERATION_DENSITY = 0.3
 
 One value for the backend's forecasts, the predictor's CVM model and fallback and the planner bench, so
 that a CVM forecast means the same everywhere. 0.3 is the value whose 2-sigma coverage was nearest the
-Gaussian ideal on the backend's own estimates (docs/results/backend_cvm.md, forecast calibration).
+Gaussian ideal on the backend's own estimates (docs/results/backend_cvm.md, forecast calibration); fitted
+to HSFM's true trajectories (training seeds 0-199, constant-velocity extrapolation from the true state,
+q = 3 var / t^3 per axis) it is 0.32 at 1 s and 0.27 at 2 s, so 0.3 stays and the planner's forecasts are
+unchanged. The backend's one-step CVM prior has its own ``BackendConfig.acceleration_std`` (HSFM is no
+white-noise-acceleration process: the best q of a constant-velocity model depends on the horizon).
 """
 
 
