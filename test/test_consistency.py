@@ -8,6 +8,7 @@ import math
 import gtsam
 import numpy as np
 
+from dynoslam_backend.factors import odometry_covariance, odometry_increment
 from dynoslam_backend.graph import BackendConfig
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput, StepInput
 from dynoslam_backend.slam import DynamicSlam
@@ -70,3 +71,27 @@ def test_robot_error_is_in_the_pose_tangent_frame() -> None:
     values = gtsam.Values()
     values.insert(1, pose)
     np.testing.assert_allclose(gtsam.Marginals(graph, values).marginalCovariance(1), covariance, atol=1e-12)
+
+
+def test_odometry_covariance_is_the_twist_noise_mapped_to_the_increment() -> None:
+    # the sensor's noise on (v, w) drawn many times: the spread of the true increment seen from the measured one
+    rng = np.random.default_rng(5)
+    true = OdometryInput(1.2, 0.8, 0.05, 0.05)
+    dt, count = 0.1, 20_000
+    noise = rng.standard_normal((count, 2)) * 0.05
+    truth = odometry_increment(true, dt)
+    errors = np.array([
+        gtsam.Pose2.Logmap(odometry_increment(OdometryInput(1.2 + dv, 0.8 + dw, 0.05, 0.05), dt).between(truth))
+        for dv, dw in noise
+    ])
+    sampled = np.cov(errors.T)
+    modelled = odometry_covariance(true, dt, 0.0)
+    np.testing.assert_allclose(np.sqrt(np.diag(sampled)), np.sqrt(np.diag(modelled)), rtol=0.03)
+    # the lateral error comes from both noises acting during the step, so it is correlated with the others
+    correlation = sampled / np.sqrt(np.outer(np.diag(sampled), np.diag(sampled)))
+    np.testing.assert_allclose(modelled / np.sqrt(np.outer(np.diag(modelled), np.diag(modelled))), correlation,
+                               atol=0.02)
+    assert abs(correlation[1, 2]) > 0.5
+    # the floor adds to the lateral variance only; the inflation scales every sigma
+    floored = odometry_covariance(true, dt, 1e-3, inflation=2.0)
+    np.testing.assert_allclose(floored, 4.0 * (modelled + np.diag([0.0, 1e-6, 0.0])), rtol=1e-12, atol=1e-15)

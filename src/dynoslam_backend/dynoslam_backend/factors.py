@@ -35,13 +35,32 @@ def odometry_increment(odometry: OdometryInput, dt: float) -> gtsam.Pose2:
     return gtsam.Pose2.Expmap(np.array([odometry.speed * dt, 0.0, odometry.angular_speed * dt]))
 
 
+def odometry_covariance(odometry: OdometryInput, dt: float, lateral_std: float, inflation: float = 1.0) -> np.ndarray:
+    """Covariance (3, 3) of the odometry increment's error in its tangent frame (x, y, theta).
+
+    The sensor adds white noise to the speed and the turn rate it reports (``dynoslam_sim.sensors``), so the
+    increment Exp(xi dt) of the measured twist xi differs from the true one by Exp(J n dt), J the right
+    Jacobian of Pose2's exponential at xi dt and n the twist noise: the covariance is J diag(sv^2, 0, sw^2)
+    J^T dt^2, whose lateral part (about v dt sw dt / 2, correlated with the heading) is the turn-rate noise
+    acting during the step. ``lateral_std`` is added on the lateral axis for what the unicycle model leaves
+    out (the simulator's Euler steps put the robot v w dt h / 2 to the side of the arc, h its 0.01 s physics
+    step: up to 4.4e-4 m at 1 m/s and the full 50 deg/s); ``inflation`` scales every sigma.
+    """
+    twist = np.array([odometry.speed * dt, 0.0, odometry.angular_speed * dt])
+    jacobian = gtsam.Pose2.ExpmapDerivative(twist)
+    noise = np.diag([(odometry.speed_std * dt) ** 2, 0.0, (odometry.angular_speed_std * dt) ** 2])
+    covariance = jacobian @ noise @ jacobian.T + np.diag([0.0, lateral_std**2, 0.0])
+    return inflation**2 * 0.5 * (covariance + covariance.T)
+
+
 def odometry_factor(
     previous: int, current: int, odometry: OdometryInput, dt: float, lateral_std: float, inflation: float = 1.0
 ) -> gtsam.BetweenFactorPose2:
-    """Odometry between consecutive poses; the twist noise maps to (sigma_v dt, lateral floor, sigma_w dt)."""
-    sigmas = inflation * np.array([odometry.speed_std * dt, lateral_std, odometry.angular_speed_std * dt])
+    """Odometry between consecutive poses with the twist noise mapped to the increment
+    (:func:`odometry_covariance`)."""
+    covariance = odometry_covariance(odometry, dt, lateral_std, inflation)
     return gtsam.BetweenFactorPose2(
-        previous, current, odometry_increment(odometry, dt), gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+        previous, current, odometry_increment(odometry, dt), gtsam.noiseModel.Gaussian.Covariance(covariance)
     )
 
 

@@ -63,7 +63,11 @@ class BackendConfig:
     model's best q grows with the horizon: 0.17-0.23 at 0.1 s, 0.32 at 1 s, 0.27 at 2 s from the truth).
     """
     kinematic_std: float = 1e-3  # CVM p_i = p_{i-1} + v_i dt [m]
-    odometry_lateral_std: float = 1e-3  # floor for the unicycle's lateral motion [m]
+    odometry_lateral_std: float = 5e-4
+    """Lateral sigma [m] per odometry interval added to the twist noise (``factors.odometry_covariance``): at
+    least the simulator's Euler-step offset from the arc (4.4e-4 m at 1 m/s and the full turn rate). Measured
+    online with the posts (held-out seeds 6000-6099, CVM): 1e-3 m made the robot conservative, NEES 2.76
+    below its bounds [2.77, 3.23], 5e-4 m gives 2.90, robot RMSE 0.0231 m either way."""
     huber_k: float = 0.0  # > 0: Huber-robust detections with this threshold (in sigmas)
     max_missed_steps: int = 5  # with a motion prior, track through this many missed detections
     initial_pose_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)  # x, y [m], theta [rad]
