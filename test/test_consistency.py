@@ -13,7 +13,7 @@ from dynoslam_backend.graph import BackendConfig
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput, StepInput
 from dynoslam_backend.slam import DynamicSlam
 from dynoslam_common import metrics
-from dynoslam_experiments.slam_evaluation import _pose_error
+from dynoslam_experiments.slam_evaluation import Consistency, NeesSummary, _pose_error
 from dynoslam_sim.robot import UnicycleRobot
 from dynoslam_sim.sensors import SensorConfig, Sensors
 
@@ -95,3 +95,19 @@ def test_odometry_covariance_is_the_twist_noise_mapped_to_the_increment() -> Non
     # the floor adds to the lateral variance only; the inflation scales every sigma
     floored = odometry_covariance(true, dt, 1e-3, inflation=2.0)
     np.testing.assert_allclose(floored, 4.0 * (modelled + np.diag([0.0, 1e-6, 0.0])), rtol=1e-12, atol=1e-15)
+
+
+def test_nees_summary_bounds_take_the_episodes_as_the_samples_and_give_the_verdict() -> None:
+    # per-episode means and counts: pooled (2 * 100 + 4 * 100 + 3 * 50 + 3 * 50) / 300 = 3
+    summary = NeesSummary.of([2.0, 4.0, 3.0, 3.0], [100, 100, 50, 50], 3)
+    assert summary.pooled == 3.0 and summary.count == 300 and summary.episodes == 4
+    assert summary.bounds95 == metrics.clustered_nees_bounds(3, [200.0, 400.0, 150.0, 150.0], [100, 100, 50, 50])
+    assert summary.independent_bounds95 == metrics.average_nees_bounds(3, 300)
+    assert summary.bounds95[1] - summary.bounds95[0] > summary.independent_bounds95[1] - summary.independent_bounds95[0]
+    assert summary.verdict is Consistency.CONSISTENT
+    # an episode without values (no pedestrian detected) counts in neither; two episodes: t with 1 dof is wide
+    wide = NeesSummary.of([4.0, 4.2, float('nan')], [100, 100, 0], 3)
+    assert wide.episodes == 2 and math.isclose(wide.pooled, 4.1) and wide.verdict is Consistency.CONSISTENT
+    # four episodes that agree: SE 0.065, bounds 3 -/+ 0.21
+    assert NeesSummary.of([4.0, 4.2, 4.1, 3.9], [100] * 4, 3).verdict is Consistency.OVERCONFIDENT
+    assert NeesSummary.of([2.0, 2.2, 2.1, 1.9], [100] * 4, 3).verdict is Consistency.UNDERCONFIDENT
