@@ -17,6 +17,7 @@ from dynoslam_predictor.ethucy import (
     SCENES,
     EthUcyResult,
     FoldMetrics,
+    FoldTraining,
     default_data_dir,
     evaluate,
     evaluate_fold,
@@ -227,19 +228,19 @@ def test_learned_models_are_trained_per_fold_or_loaded_from_the_fold_directory(
 ) -> None:
     calls: list[tuple] = []
 
-    def train_fold(model: str, fold: str, train: list, val: list, seed: int, **budget: object) -> None:
-        calls.append((model, len(train), len(val), seed, budget))
+    def train_fold(model: str, fold: str, train: list, val: list, seed: int, training: FoldTraining) -> None:
+        calls.append((model, len(train), len(val), seed, training))
 
     monkeypatch.setattr(ethucy, 'train_fold', train_fold)
     monkeypatch.setattr('dynoslam_predictor.models.load_predictor', lambda *args, **kwargs: calls.append(args))
     monkeypatch.setattr(ethucy, 'WEIGHTS_DIR', tmp_path)
-    predictor_factory('gat', True, seed=3, minutes=2.0)('ZARA1', [SCENE], [SCENE, SCENE])
+    predictor_factory('gat', True, seed=3, training=FoldTraining(minutes=2.0))('ZARA1', [SCENE], [SCENE, SCENE])
     with pytest.raises(ethucy.MissingWeightsError, match='no shipped gat_stochastic weights'):
         predictor_factory('gat_stochastic', False)('ZARA1', [], [])
     (tmp_path / 'ethucy_zara1').mkdir()
     (tmp_path / 'ethucy_zara1' / 'gat.pt').touch()
     predictor_factory('gat_stochastic', False)('ZARA1', [], [])
-    budget = {'minutes': 2.0, 'noise_steps': 200, 'save_weights': False}
+    budget = FoldTraining(minutes=2.0, noise_steps=200, save_to=None)
     assert calls == [('gat', 1, 2, 3, budget), ('gat_stochastic', tmp_path / 'ethucy_zara1')]
 
 

@@ -26,6 +26,7 @@ import logging
 import os
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 
@@ -321,11 +322,14 @@ def load_trajectories(directory: Path, split: str, limit: int | None = None) -> 
         LOG.warning(
             '%s: %d of the %d %s episodes are not generated', directory, len(seeds) - len(present), len(seeds), split
         )
+    return load_episodes(directory, present[:limit])
+
+
+def load_episodes(directory: Path, seeds: Sequence[int]) -> list[Trajectories]:
+    """One ``Trajectories`` per episode of ``seeds`` (generated ones), in that order."""
     dt = _read_manifest(directory)['tick_period']
     columns = ['step', 'agent_id', 'x', 'y']
-    return [
-        _trajectories(pq.read_table(episode_path(directory, 'agents', s), columns=columns), dt) for s in present[:limit]
-    ]
+    return [_trajectories(pq.read_table(episode_path(directory, 'agents', s), columns=columns), dt) for s in seeds]
 
 
 def _trajectories(table: pa.Table, dt: float) -> Trajectories:

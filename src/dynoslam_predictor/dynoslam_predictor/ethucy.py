@@ -12,7 +12,7 @@ import functools
 import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -306,9 +306,10 @@ def _average(results: list[FoldMetrics]) -> FoldMetrics:
     )
 
 
-def weights_dir(fold: str) -> Path:
-    """The shipped weights of the models trained on fold ``fold``: ``<stem>.pt`` and ``<stem>.json`` per model."""
-    return WEIGHTS_DIR / f'ethucy_{fold.lower()}'
+def weights_dir(fold: str, root: Path | None = None) -> Path:
+    """Where the models trained on fold ``fold`` are (``<stem>.pt`` and ``<stem>.json`` per model): under ``root``,
+    by default the shipped weights."""
+    return (root or WEIGHTS_DIR) / f'ethucy_{fold.lower()}'
 
 
 def cvm_factory(fold: str, train: list[Trajectories], val: list[Trajectories]) -> Predictor:
@@ -318,21 +319,28 @@ def cvm_factory(fold: str, train: list[Trajectories], val: list[Trajectories]) -
     return CvmPredictor(velocity_steps=1)
 
 
-def train_fold(
-    model: str,
-    fold: str,
-    train: list[Trajectories],
-    val: list[Trajectories],
-    seed: int,
-    minutes: float,
-    noise_steps: int,
-    save_weights: bool,
-) -> Predictor:
-    """``model`` trained on one fold's scenes for at most ``minutes`` (8 observed, 12 predicted steps).
+@dataclass(frozen=True)
+class FoldTraining:
+    """How each fold's model is trained and where it goes."""
 
-    With ``save_weights`` the weights and card go to ``weights_dir(fold)`` (what the shipped factory loads).
+    minutes: float | None = 4.0  # wall-clock budget of the mean; None: none (the step count alone bounds it)
+    max_steps: int | None = None  # None: ``TrainingConfig``'s
+    noise_steps: int = 200
+    save_to: Path | None = None  # weights root the fold directories are written under; None: not saved
+    command: tuple[str, ...] | None = None  # the run's ``dynoslam`` arguments, '{fold}' standing for the fold
+    data_dir: Path | None = None  # for the fingerprint of the files read (default: ``default_data_dir()``)
+
+
+def train_fold(
+    model: str, fold: str, train: list[Trajectories], val: list[Trajectories], seed: int, training: FoldTraining
+) -> Predictor:
+    """``model`` trained on one fold's scenes (8 observed, 12 predicted steps), within ``training``'s budget.
+
+    With ``training.save_to`` the weights and card go to ``weights_dir(fold, save_to)``; the card's provenance
+    (``training.train``) then also holds the fold's command, pinned to the steps run, and the data fingerprint.
     """
     from dynoslam_predictor.models import predictor_from_state
+    from dynoslam_predictor.provenance import commands, files_sha256
     from dynoslam_predictor.training import TrainingConfig, save
     from dynoslam_predictor.training import train as fit
 
@@ -340,28 +348,36 @@ def train_fold(
         history=OBSERVED - 1,
         horizon=PREDICTED,
         metric_times=(DT * PREDICTED / 2, DT * PREDICTED),
-        max_minutes=minutes,
-        noise_steps=noise_steps,
+        max_minutes=training.minutes,
+        noise_steps=training.noise_steps,
     )
-    print(f'[ethucy] fold {fold}: training {model} on {len(train)} scenes for at most {minutes} min', file=sys.stderr)
+    if training.max_steps is not None:
+        config = replace(config, max_steps=training.max_steps)
+    budget = 'no time budget' if training.minutes is None else f'at most {training.minutes} min'
+    print(f'[ethucy] fold {fold}: training {model} on {len(train)} scenes, {budget}', file=sys.stderr)
     stem = ModelName.parse(model).network
     predictor, card = fit(stem, train, val, seed, config)
-    if save_weights:
-        card['data'] |= {'fold': fold, 'train_files': list(FOLDS[fold].train), 'val_files': list(FOLDS[fold].val)}
-        save(predictor, card, weights_dir(fold), stem)
+    if training.save_to is not None:
+        spec = FOLDS[fold]
+        card['data'] |= {'fold': fold, 'train_files': list(spec.train), 'val_files': list(spec.val)}
+        root = training.data_dir or default_data_dir()
+        card['provenance']['data_sha256'] = files_sha256([root / name for name in (*spec.train, *spec.val)], root)
+        if training.command is not None:
+            argv = [fold if part == '{fold}' else part for part in training.command]
+            output = f'{weights_dir(fold, Path()).as_posix()}/{stem}.json'
+            card['provenance'] |= commands(argv, card['log']['steps'], '--minutes', output)
+        save(predictor, card, weights_dir(fold, training.save_to), stem)
     return predictor_from_state(card, predictor.net.state_dict(), stochastic=ModelName.parse(model).stochastic)
 
 
 def predictor_factory(
-    model: str, train: bool, seed: int = 0, minutes: float = 4.0, noise_steps: int = 200, save_weights: bool = False
+    model: str, train: bool, seed: int = 0, training: FoldTraining | None = None
 ) -> PredictorFactory:
-    """CVM; a learned model trained per fold (``train``) or loaded from its shipped per-fold weights."""
+    """CVM; a learned model trained per fold (``train``, with ``training``) or loaded from its shipped weights."""
     if model == 'cvm':
         return cvm_factory
     if train:
-        return functools.partial(
-            train_fold, model, seed=seed, minutes=minutes, noise_steps=noise_steps, save_weights=save_weights
-        )
+        return functools.partial(train_fold, model, seed=seed, training=training or FoldTraining())
 
     def shipped(fold: str, train_scenes: list[Trajectories], val_scenes: list[Trajectories]) -> Predictor:
         from dynoslam_predictor.models import load_predictor

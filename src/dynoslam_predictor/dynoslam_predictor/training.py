@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import copy
 import json
-import subprocess
 import sys
 import time
 from collections.abc import Sequence
@@ -37,12 +36,22 @@ from dynoslam_predictor.features import FeatureConfig
 from dynoslam_predictor.interface import Trajectories
 from dynoslam_predictor.models import LearnedPredictor, predictor_from_state
 from dynoslam_predictor.network import NOISE_ROWS, MotionNet, NetConfig, noise_with_silent_first, rollout
+from dynoslam_predictor.provenance import (
+    deterministic_torch,
+    git_state,
+    library_versions,
+    stream_seed,
+    weights_sha256,
+)
 
-CARD_FORMAT = 1
+CARD_FORMAT = 2  # 2: a ``provenance`` block (code, libraries, determinism, steps, commands; docs/predictor.md)
 MODELS = ('mlp', 'gat')
 CALIBRATION_EXPONENTS = (-2.0, -1.5, -1.0, -0.5, 0.0, 0.5, 1.0, 1.5, 2.0)  # noise scales 2^e tried first
 COVARIANCE_JITTER = 1e-4  # [m^2] added to sample covariances in the NLL
 TrainingData = Sequence[Trajectories] | WindowSource  # true tracks, or ready windows (estimated histories)
+# Named random streams of a training run (seeded by [seed, stream]): the initial weights, the windows of the mean's
+# and of the noise head's batches, the Monte-Carlo noise of the NLL. The evaluation draws from its own ``seed``.
+STREAM_INIT, STREAM_MEAN_WINDOWS, STREAM_NOISE_WINDOWS, STREAM_NLL_NOISE = range(4)
 
 
 @dataclass(frozen=True)
@@ -61,7 +70,7 @@ class TrainingConfig:
     batch_size: int = 32  # windows per optimiser step
     learning_rate: float = 2e-3
     max_steps: int = 20_000
-    max_minutes: float = 20.0  # wall-time budget of the mean's training
+    max_minutes: float | None = 20.0  # wall-time budget of the mean's training; None: none (steps reproducible)
     eval_every: int = 250  # optimiser steps between validations
     patience: int = 6  # validations without improvement before stopping (learning rate halved after 2)
     val_windows: int = 2000
@@ -122,11 +131,13 @@ class Trainer:
         progress: bool,
         initial_state: dict[str, torch.Tensor] | None = None,
     ) -> None:
-        torch.manual_seed(seed)
         self.model, self.config, self.seed = model, config, seed
-        self.rng = np.random.default_rng(seed)
-        self.generator = torch.Generator().manual_seed(seed)
-        self.net = MotionNet(config.network(model))
+        self.mean_windows = np.random.default_rng([seed, STREAM_MEAN_WINDOWS])
+        self.noise_windows = np.random.default_rng([seed, STREAM_NOISE_WINDOWS])
+        self.generator = torch.Generator().manual_seed(stream_seed(seed, STREAM_NLL_NOISE))
+        with torch.random.fork_rng():  # the initial weights from their own stream, the global one untouched
+            torch.manual_seed(stream_seed(seed, STREAM_INIT))
+            self.net = MotionNet(config.network(model))
         if initial_state is not None:
             self.net.load_state_dict(initial_state)
         self.train = as_windows(train, config.history, config.train_horizon or config.horizon)
@@ -135,17 +146,22 @@ class Trainer:
         self.progress = progress
 
     def _random_batch(self) -> Batch:
-        return self.train.batch(self.rng.integers(len(self.train), size=self.config.batch_size))
+        return self.train.batch(self.mean_windows.integers(len(self.train), size=self.config.batch_size))
 
     def _validate(self) -> float:
         return evaluate(self.net, self.val, self.val_rows, self.config.metric_times)['ade']
 
-    def fit_mean(self) -> dict[str, float]:
-        """Optimise the velocity head and encoders with early stopping; restore the best validation state."""
+    def fit_mean(self) -> dict[str, float | int | str]:
+        """Optimise the velocity head and encoders with early stopping; restore the best validation state.
+
+        Stops after ``patience`` validations without improvement ('patience'), at ``max_steps`` ('max_steps') or
+        at the wall-clock budget ('time_budget': how many steps that is depends on the machine's speed and load).
+        """
         config = self.config
         optimiser = torch.optim.Adam(self.net.parameters(), lr=config.learning_rate)
         best, best_state, best_step, stale, losses = np.inf, copy.deepcopy(self.net.state_dict()), 0, 0, []
-        deadline = time.monotonic() + 60.0 * config.max_minutes
+        deadline = np.inf if config.max_minutes is None else time.monotonic() + 60.0 * config.max_minutes
+        stopped_by = 'max_steps'
         bar = tqdm(total=config.max_steps, desc=f'train {self.model}', file=sys.stderr, disable=not self.progress)
         for step in range(1, config.max_steps + 1):
             loss = rollout_loss(self.net, self._random_batch())
@@ -167,12 +183,14 @@ class Trainer:
                         group['lr'] /= 2
             bar.set_postfix(loss=f'{np.mean(losses[-config.eval_every :]):.4f}', val_ade=f'{score:.4f}')
             if stale >= config.patience or time.monotonic() >= deadline:
+                stopped_by = 'patience' if stale >= config.patience else 'time_budget'
                 break
         bar.close()
         self.net.load_state_dict(best_state)
         return {
             'steps': step,
             'best_step': best_step,
+            'stopped_by': stopped_by,
             'best_val_ade': float(best),
             'first_train_loss': float(np.mean(losses[:10])),
             'final_train_loss': float(np.mean(losses[-10:])),
@@ -192,7 +210,7 @@ class Trainer:
         optimiser = torch.optim.Adam(out.parameters(), lr=3e-3)
         losses = []
         for _ in tqdm(range(config.noise_steps), desc='noise', file=sys.stderr, disable=not self.progress):
-            batch = self.train.batch(self.rng.integers(len(self.train), size=max(1, config.batch_size // 4)))
+            batch = self.train.batch(self.noise_windows.integers(len(self.train), size=max(1, config.batch_size // 4)))
             loss = gaussian_nll(self.net, batch, config.noise_samples, self.generator)
             optimiser.zero_grad()
             loss.backward()
@@ -231,15 +249,14 @@ class Trainer:
         return 2.0 ** min(errors, key=errors.get)
 
 
-def git_commit() -> str | None:
-    """HEAD of the repository holding this file, if any (read-only)."""
-    try:
-        result = subprocess.run(
-            ['git', 'rev-parse', 'HEAD'], cwd=Path(__file__).parent, capture_output=True, text=True, check=True
-        )
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return result.stdout.strip()
+def validation_metrics(net: MotionNet, val: WindowSource, config: TrainingConfig, scale: float, seed: int) -> dict:
+    """Deterministic and Monte-Carlo metrics on the ``val_windows`` spread over ``val`` (the card's ``validation``
+    and ``validation_stochastic``; ``card metrics`` recomputes them with this same function)."""
+    rows, times = val.spread(config.val_windows), config.metric_times
+    return {
+        'validation': evaluate(net, val, rows, times),
+        'validation_stochastic': evaluate(net, val, rows, times, config.num_samples, scale, seed),
+    }
 
 
 def train(
@@ -250,19 +267,26 @@ def train(
     config: TrainingConfig | None = None,
     progress: bool = True,
     initial_state: dict[str, torch.Tensor] | None = None,
+    threads: int = 1,
 ) -> tuple[LearnedPredictor, dict]:
     """Train ``model`` ('mlp' or 'gat'), from scratch or fine-tuned from ``initial_state``; predictor and card.
 
     The card holds everything to rebuild it (``predictor_from_state``); its stochastic variant samples with the
-    calibrated ``noise_scale``.
+    calibrated ``noise_scale``. Training runs on ``threads`` torch threads with deterministic algorithms
+    (``deterministic_torch``); the card's ``provenance`` says with which code, libraries and steps. The caller
+    adds the command lines (``provenance.command``/``reproduce``) it knows.
     """
     config = config or TrainingConfig()
     start = time.monotonic()
-    trainer = Trainer(model, train, val, seed, config, progress, initial_state)
-    log = trainer.fit_mean()
-    if config.noise_steps:
-        log |= trainer.fit_noise()
-    scale = trainer.calibrate() if config.calibrate else 1.0
+    code = git_state()
+    with deterministic_torch(threads):
+        trainer = Trainer(model, train, val, seed, config, progress, initial_state)
+        log = trainer.fit_mean()
+        if config.noise_steps:
+            log |= trainer.fit_noise()
+        scale = trainer.calibrate() if config.calibrate else 1.0
+        metrics = validation_metrics(trainer.net, trainer.val, config, scale, seed)
+    state = trainer.net.state_dict()
     card = {
         'format': CARD_FORMAT,
         'model': model,
@@ -271,18 +295,28 @@ def train(
         'num_samples': config.num_samples,
         'noise_scale': scale,
         'seed': seed,
-        'commit': git_commit(),
+        'commit': code.commit,
         'training': asdict(config),
         'data': {'train_windows': len(trainer.train), 'val_windows': len(trainer.val_rows)},
         'parameters': sum(parameter.numel() for parameter in trainer.net.parameters()),
         'log': log,
-        'metrics': {
-            'validation': evaluate(trainer.net, trainer.val, trainer.val_rows, config.metric_times),
-            'validation_stochastic': trainer.stochastic_metrics(scale),
-        },
+        'metrics': metrics,
         'training_time_s': time.monotonic() - start,
+        'provenance': {
+            'commit': code.commit,
+            'dirty': code.dirty,
+            'versions': library_versions(),
+            'threads': threads,
+            'deterministic_algorithms': True,
+            'seed': seed,
+            'steps': log['steps'],
+            'kept_step': log['best_step'],
+            'stopped_by': log['stopped_by'],
+            'weights_sha256': weights_sha256(state),
+            'initial_weights_sha256': None if initial_state is None else weights_sha256(initial_state),
+        },
     }
-    return predictor_from_state(card, trainer.net.state_dict()), card
+    return predictor_from_state(card, state), card
 
 
 def save(predictor: LearnedPredictor, card: dict, directory: Path, stem: str) -> None:
@@ -297,6 +331,13 @@ def card_config(card: dict) -> TrainingConfig:
     stored = card['training']
     tuples = {key: tuple(stored[key]) for key in ('metric_times', 'calibration_levels') if key in stored}
     return TrainingConfig(**{**stored, **tuples})
+
+
+def card_validation_metrics(predictor: LearnedPredictor, card: dict, val: TrainingData) -> dict:
+    """A card's ``validation`` and ``validation_stochastic`` metrics, recomputed from its weights on ``val``."""
+    config = card_config(card)
+    windows = as_windows(val, config.history, config.horizon)
+    return validation_metrics(predictor.net, windows, config, card['noise_scale'], card['seed'])
 
 
 def test_metrics(predictor: LearnedPredictor, card: dict, data: TrainingData, count: int) -> dict:

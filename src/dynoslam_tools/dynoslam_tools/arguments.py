@@ -27,6 +27,13 @@ def positive_float(text: str) -> float:
     return value
 
 
+def budget_minutes(text: str) -> float | None:
+    """A wall-clock budget [min] > 0, or 'off' (None): no budget, the run is bounded by its step count alone."""
+    if text.strip().lower() == 'off':
+        return None
+    return positive_float(text)
+
+
 def non_negative_float(text: str) -> float:
     """A finite number >= 0."""
     value = _number(text, float)

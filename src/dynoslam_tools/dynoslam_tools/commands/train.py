@@ -9,11 +9,19 @@ from pathlib import Path
 
 import torch
 
-from dynoslam_experiments.dataset import episode_path, load_trajectories, split_seeds
+from dynoslam_experiments.dataset import TABLES, episode_path, load_trajectories, split_seeds
 from dynoslam_experiments.estimated import ExtractionConfig, extract
 from dynoslam_predictor.models import WEIGHTS_DIR
+from dynoslam_predictor.provenance import (
+    DATA_PLACEHOLDER,
+    commands,
+    deterministic_torch,
+    files_sha256,
+    repository_relative,
+    weights_sha256,
+)
 from dynoslam_predictor.training import MODELS, TrainingConfig, card_config, save, test_metrics, train
-from dynoslam_tools.arguments import non_negative_int, positive_float, positive_int, probability
+from dynoslam_tools.arguments import budget_minutes, non_negative_int, positive_float, positive_int, probability
 
 HELP = 'train the MLP or GAT predictor on a generated dataset (CPU)'
 
@@ -29,7 +37,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--test-windows', type=non_negative_int, default=3000, help='test-split windows evaluated (0: none)'
     )
-    parser.add_argument('--max-minutes', type=positive_float, default=TrainingConfig.max_minutes)
+    parser.add_argument(
+        '--max-minutes',
+        type=budget_minutes,
+        default=TrainingConfig.max_minutes,
+        help="wall-clock budget of the mean's training, or 'off' (a card's reproduce command: steps pinned, no budget)",
+    )
     parser.add_argument('--max-steps', type=positive_int, default=TrainingConfig.max_steps)
     parser.add_argument(
         '--histories',
@@ -63,9 +76,49 @@ def seed_ranges(seeds: list[int]) -> str:
     return ', '.join(ranges)
 
 
+def command_line(args: argparse.Namespace) -> list[str]:
+    """The ``dynoslam`` arguments of this run with every option the weights depend on (the data directory as
+    ``DATA_PLACEHOLDER``; no ``--out``, ``--workers`` or progress bar: they change nothing in the weights)."""
+    argv = ['train', '--model', args.model, '--data', DATA_PLACEHOLDER, '--seed', str(args.seed)]
+    if args.limit is not None:
+        argv += ['--limit', str(args.limit)]
+    argv += ['--val-fraction', repr(args.val_fraction), '--test-windows', str(args.test_windows)]
+    minutes = args.max_minutes
+    argv += ['--max-minutes', 'off' if minutes is None else repr(minutes), '--max-steps', str(args.max_steps)]
+    argv += ['--histories', args.histories]
+    if args.init is not None:
+        argv += ['--init', repository_relative(args.init)]
+    if args.learning_rate is not None:
+        argv += ['--learning-rate', repr(args.learning_rate)]
+    return [*argv, '--threads', str(args.threads)]
+
+
+def data_sha256(directory: Path, seeds: list[int]) -> str:
+    """Fingerprint of the dataset files a run reads: the manifest and both tables of ``seeds``."""
+    paths = [Path(directory) / 'manifest.json']
+    paths += [episode_path(directory, table, seed) for seed in seeds for table in TABLES]
+    return files_sha256([path for path in paths if path.exists()], Path(directory))
+
+
+def parse_seed_ranges(text: str) -> list[int]:
+    """Inverse of ``seed_ranges``: '0-940, 942' -> [0, ..., 940, 942]."""
+    seeds: list[int] = []
+    for part in filter(None, (piece.strip() for piece in text.split(','))):
+        first, _, last = part.partition('-')
+        seeds += range(int(first), int(last or first) + 1)
+    return seeds
+
+
 def run(args: argparse.Namespace) -> dict:
-    """``dynoslam train``: train on ``--data``'s train split, evaluate on its test split, save; the card."""
-    torch.set_num_threads(args.threads)
+    """``dynoslam train``: train on ``--data``'s train split, evaluate on its test split, save; the card.
+
+    Everything (training and test metrics) runs on ``--threads`` torch threads with deterministic algorithms.
+    """
+    with deterministic_torch(args.threads):
+        return _train_and_test(args)
+
+
+def _train_and_test(args: argparse.Namespace) -> dict:
     seeds = generated_seeds(args.data, 'train', args.limit)
     split = len(seeds) - max(1, round(args.val_fraction * len(seeds)))
     config, initial_state, origin = TrainingConfig(), None, {}
@@ -73,8 +126,16 @@ def run(args: argparse.Namespace) -> dict:
         initial_card = json.loads((args.init / f'{args.model}.json').read_text())
         initial_state = torch.load(args.init / f'{args.model}.pt', weights_only=True)
         config = card_config(initial_card)
-        card_path = str(args.init / f'{args.model}.json')
-        origin = {'initialised_from': {'card': card_path, 'commit': initial_card.get('commit'), **initial_card['data']}}
+        initial_code = initial_card.get('provenance', {})
+        origin = {
+            'initialised_from': {
+                'card': repository_relative(args.init / f'{args.model}.json'),
+                'commit': initial_code.get('commit', initial_card.get('commit')),
+                'dirty': initial_code.get('dirty'),
+                'weights_sha256': weights_sha256(initial_state),
+                **initial_card['data'],
+            }
+        }
     config = replace(
         config,
         max_minutes=args.max_minutes,
@@ -88,7 +149,9 @@ def run(args: argparse.Namespace) -> dict:
     else:
         scenes = load_trajectories(args.data, 'train', args.limit)
         train_data, val_data = scenes[:split], scenes[split:]
-    predictor, card = train(args.model, train_data, val_data, args.seed, config, not args.no_progress, initial_state)
+    predictor, card = train(
+        args.model, train_data, val_data, args.seed, config, not args.no_progress, initial_state, args.threads
+    )
     card['data'] |= {
         'directory': str(args.data),
         'histories': args.histories,
@@ -96,12 +159,16 @@ def run(args: argparse.Namespace) -> dict:
         'val_seeds': seed_ranges(seeds[split:]),
         **origin,
     }
+    test_seeds = generated_seeds(args.data, 'test') if args.test_windows else []
     if args.test_windows:
-        test_seeds = generated_seeds(args.data, 'test')
         card['data']['test_seeds'] = seed_ranges(test_seeds)
         card['metrics']['test'] = test_metrics(predictor, card, load_trajectories(args.data, 'test'), args.test_windows)
         if args.histories == 'estimated':
             test_data = extract(args.data, test_seeds, extraction, args.workers)
             card['metrics']['test_estimated'] = test_metrics(predictor, card, test_data, args.test_windows)
+    card['provenance'] |= {
+        **commands(command_line(args), card['log']['steps'], '--max-minutes', f'{args.model}.json'),
+        'data_sha256': data_sha256(args.data, seeds + test_seeds),
+    }
     save(predictor, card, args.out, args.model)
     return card
