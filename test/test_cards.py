@@ -87,7 +87,7 @@ def test_git_state_is_dirty_only_when_a_tracked_file_is_modified(tmp_path: Path)
     (tmp_path / 'notes.txt').write_text('untracked\n')
     assert git_state(tmp_path).dirty is False
     (tmp_path / 'code.py').write_text('x = 2\n')
-    assert git_state(tmp_path) == provenance.GitState(head, True)
+    assert git_state(tmp_path) == provenance.GitState(head, True, ('code.py',))
 
 
 def test_a_card_records_a_modified_tree(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
@@ -104,6 +104,7 @@ def test_a_card_records_a_modified_tree(monkeypatch: pytest.MonkeyPatch, tmp_pat
                             calibrate=False)
     _, card = train('mlp', scenes, scenes, 0, config, progress=False)
     assert card['provenance']['dirty'] is True and card['provenance']['commit'] == git_state(tmp_path).commit
+    assert card['provenance']['modified_files'] == ['code.py']
     assert card['commit'] == card['provenance']['commit'] and card['format'] == 2
 
 
@@ -184,7 +185,7 @@ def test_card_metrics_recomputes_the_same_metrics_and_keeps_unknown_fields(tuned
     copy = tmp_path / 'gat.json'
     copy.write_text(json.dumps(card))
     copy.with_suffix('.pt').write_bytes(tuned.with_suffix('.pt').read_bytes())
-    result = dynoslam('card', 'metrics', str(copy), '--data', str(data))
+    result = dynoslam('card', 'metrics', str(copy), '--data', str(data))['cards'][0]
     assert result['changed'] == {'validation.ade': [1.0, json.loads(tuned.read_text())['metrics']['validation']['ade']]}
     rewritten = json.loads(copy.read_text())
     assert rewritten['metrics'] == json.loads(tuned.read_text())['metrics']  # the training's own metrics, again
@@ -230,4 +231,4 @@ def test_ethucy_cards_have_the_same_provenance_and_reproduce(tmp_path: Path) -> 
     assert recorded['reproduce'][recorded['reproduce'].index('--max-steps') + 1] == str(recorded['steps'])
     assert DATA_PLACEHOLDER in recorded['reproduce'] and str(data) not in recorded['reproduce']
     assert dynoslam('card', 'check', str(path), '--data', str(data))['verdict'] == 'identical'
-    assert dynoslam('card', 'metrics', str(path), '--data', str(data))['changed'] == {}
+    assert dynoslam('card', 'metrics', str(path), '--data', str(data))['cards'][0]['changed'] == {}

@@ -26,6 +26,7 @@ PACKAGE_DIR = Path(__file__).resolve().parent
 DATA_PLACEHOLDER = '{data}'
 """Stands for the data directory in a card's commands: the directory is an argument of the re-run, not a path of
 the machine that trained."""
+MODIFIED_LISTED = 20  # modified files a card lists (the flag says whether there are any)
 WEIGHT_TOLERANCE = 1e-6
 """Largest |difference| of any weight [-] for which a re-run counts as ``close`` (not bit-identical)."""
 METRIC_TOLERANCE = 1e-6
@@ -38,6 +39,7 @@ class GitState:
 
     commit: str | None
     dirty: bool | None  # ``git status --porcelain --untracked-files=no`` printed something
+    modified: tuple[str, ...] = ()  # the tracked files it listed (repository-relative), at most MODIFIED_LISTED
 
 
 def _git(directory: Path, *arguments: str) -> str | None:
@@ -56,7 +58,10 @@ def git_state(directory: Path | None = None) -> GitState:
     if commit is None:
         return GitState(None, None)
     status = _git(directory, 'status', '--porcelain', '--untracked-files=no')
-    return GitState(commit.strip(), None if status is None else bool(status.strip()))
+    if status is None:
+        return GitState(commit.strip(), None)
+    modified = tuple(line[3:] for line in status.splitlines() if line.strip())
+    return GitState(commit.strip(), bool(modified), modified[:MODIFIED_LISTED])
 
 
 def repository_root(directory: Path | None = None) -> Path | None:

@@ -305,6 +305,7 @@ def train(
         'provenance': {
             'commit': code.commit,
             'dirty': code.dirty,
+            'modified_files': list(code.modified),
             'versions': library_versions(),
             'threads': threads,
             'deterministic_algorithms': True,

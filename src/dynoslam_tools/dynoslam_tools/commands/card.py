@@ -27,6 +27,7 @@ from dynoslam_predictor.models import predictor_from_state
 from dynoslam_predictor.provenance import (
     DATA_PLACEHOLDER,
     Comparison,
+    GitState,
     Verdict,
     compare_runs,
     deterministic_torch,
@@ -54,8 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     check.add_argument('--out', type=Path, help='keep the re-run here (default: a temporary directory)')
     check.add_argument('--json', action='store_true')
     metrics = actions.add_parser('metrics', help="recompute the card's metrics from its weights and rewrite the card")
-    metrics.add_argument('card', type=Path, help='model card (.json; its weights are the .pt beside it)')
-    metrics.add_argument('--data', type=Path, required=True, help='the data directory the card was trained on')
+    metrics.add_argument('cards', type=Path, nargs='+', help='model cards (.json; the weights are the .pt beside)')
+    metrics.add_argument('--data', type=Path, required=True, help='the data directory the cards were trained on')
     metrics.add_argument('--workers', type=positive_int, default=1, help='processes estimating histories')
     metrics.add_argument('--dry-run', action='store_true', help='print the changes, do not rewrite the card')
     metrics.add_argument('--json', action='store_true')
@@ -182,11 +183,12 @@ def _simulated_metrics(card: dict, predictor, data: Path, workers: int) -> tuple
     return metrics, train_seeds + val_seeds + test_seeds
 
 
-def recompute_metrics(args: argparse.Namespace) -> dict:
-    """``card metrics``: the card's metrics from its weights and the current evaluation code; rewrite the card."""
+def recompute_metrics(path: Path, args: argparse.Namespace, code: GitState) -> dict:
+    """The metrics of the card ``path`` from its weights and the current evaluation code (``code``: the tree they
+    are computed with, read before any card is rewritten); rewrite the card unless ``--dry-run``."""
     from dynoslam_tools.commands.train import data_sha256
 
-    card, state = load_card(args.card)
+    card, state = load_card(path)
     predictor = predictor_from_state(card, state)
     with deterministic_torch(card.get('provenance', {}).get('threads', 1)):
         if 'fold' in card['data']:  # dynoslam ethucy --train --save: validated on the fold's val files
@@ -200,18 +202,18 @@ def recompute_metrics(args: argparse.Namespace) -> dict:
             data_hash = data_sha256(args.data, seeds)
     before, after = numeric_leaves(card['metrics']), numeric_leaves(metrics)
     changed = {key: [before.get(key), value] for key, value in after.items() if before.get(key) != value}
-    code = git_state()
     card['metrics'] = {**card['metrics'], **metrics}  # splits this command does not compute are kept
     card['metrics_provenance'] = {
         'commit': code.commit,
         'dirty': code.dirty,
-        'command': ['card', 'metrics', repository_relative(args.card), '--data', DATA_PLACEHOLDER],
+        'modified_files': list(code.modified),
+        'command': ['card', 'metrics', repository_relative(path), '--data', DATA_PLACEHOLDER],
         'data_sha256': data_hash,
     }
     if not args.dry_run:
-        write_card(card, args.card)
+        write_card(card, path)
     return {
-        'card': repository_relative(args.card),
+        'card': repository_relative(path),
         'written': not args.dry_run,
         'metrics': len(after),
         'changed': changed,
@@ -222,9 +224,13 @@ def recompute_metrics(args: argparse.Namespace) -> dict:
 def run(args: argparse.Namespace) -> dict:
     """``dynoslam card check|metrics``."""
     if args.action == 'metrics':
-        result = recompute_metrics(args)
-        print(f'[dynoslam card metrics] {len(result["changed"])} of {result["metrics"]} metrics changed', flush=True)
-        return result
+        code = git_state()  # before the first card is rewritten: the cards are tracked files too
+        results = []
+        for path in args.cards:
+            results.append(recompute_metrics(path, args, code))
+            changed = len(results[-1]['changed'])
+            print(f'[dynoslam card metrics] {path}: {changed} of {results[-1]["metrics"]} metrics changed', flush=True)
+        return {'cards': results}
     result = check(args)
     comparison = result.comparison
     print(
