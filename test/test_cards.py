@@ -169,11 +169,14 @@ def test_check_reproduces_the_card_and_a_changed_seed_differs(
     card = json.loads(tuned.read_text())
     reproduce = card['provenance']['reproduce']
     reproduce[reproduce.index('--seed') + 1] = '2'
+    card['provenance']['dirty'] = True  # as if trained on a modified tree: the check says so
     changed = tmp_path / 'gat.json'
     changed.write_text(json.dumps(card))
     changed.with_suffix('.pt').write_bytes(tuned.with_suffix('.pt').read_bytes())
     other = dynoslam('card', 'check', str(changed), '--data', str(data))
     assert other['verdict'] == 'differs' and other['comparison']['max_weight_difference'] > 0.0
+    assert other['card_dirty'] is True and any('modified tree' in note for note in other['notes'])
+    assert not any('modified tree: its commit' in note for note in result['notes']) or result['card_dirty']
     assert 'verdict: differs' in capsys.readouterr().out
 
 
