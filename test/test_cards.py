@@ -233,5 +233,7 @@ def test_ethucy_cards_have_the_same_provenance_and_reproduce(tmp_path: Path) -> 
     assert recorded['reproduce'][recorded['reproduce'].index('--minutes') + 1] == 'off'
     assert recorded['reproduce'][recorded['reproduce'].index('--max-steps') + 1] == str(recorded['steps'])
     assert DATA_PLACEHOLDER in recorded['reproduce'] and str(data) not in recorded['reproduce']
-    assert dynoslam('card', 'check', str(path), '--data', str(data))['verdict'] == 'identical'
+    page = tmp_path / 'check.md'
+    assert cli.main(['card', 'check', str(path), '--data', str(data), '--write', str(page)]) == 0
+    assert '| verdict | identical |' in page.read_text()
     assert dynoslam('card', 'metrics', str(path), '--data', str(data))['cards'][0]['changed'] == {}

@@ -53,6 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     check.add_argument('--data', type=Path, required=True, help='the data directory of the run ({data} in its command)')
     check.add_argument('--init', type=Path, help="fine-tunes: the init weights' directory (default: the card's)")
     check.add_argument('--out', type=Path, help='keep the re-run here (default: a temporary directory)')
+    check.add_argument('--write', type=Path, metavar='FILE.md', help='also write the verdict as a Markdown page')
     check.add_argument('--json', action='store_true')
     metrics = actions.add_parser('metrics', help="recompute the card's metrics from its weights and rewrite the card")
     metrics.add_argument('cards', type=Path, nargs='+', help='model cards (.json; the weights are the .pt beside)')
