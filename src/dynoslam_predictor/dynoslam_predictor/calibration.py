@@ -53,6 +53,7 @@ class Provenance:
     commit: str | None  # git commit of the code that produced it
     num_samples: int  # Monte-Carlo samples of the forecasts it was fitted on
     forecasts: int  # pedestrian forecasts (one per pedestrian and window) it was fitted on
+    dirty: bool | None = None  # a tracked file differed from ``commit`` (None: unknown, e.g. outside a repository)
 
 
 FEATURES = ('log_spread', 'log_nearest', 'log_speed', 'valid', 'turn')

@@ -86,7 +86,9 @@ def _sim(args: argparse.Namespace) -> tuple[list, list[str], dict]:
     from dynoslam_experiments.forecast_calibration import simulated_errors
     from dynoslam_predictor.calibration import Provenance, fit, write_to_card
     from dynoslam_predictor.models import WEIGHTS_DIR
-    from dynoslam_predictor.training import git_commit
+    from dynoslam_predictor.provenance import git_state
+
+    git = git_state()  # read once, before any card (a tracked file) is rewritten
 
     directory = args.weights or WEIGHTS_DIR
     card_path = directory / f'{ModelName.parse(args.model).network}.json'
@@ -103,8 +105,8 @@ def _sim(args: argparse.Namespace) -> tuple[list, list[str], dict]:
     calibration_errors = simulated_errors(args.model, seeds, args.samples, weights=args.weights,
                                           workers=args.workers, cache=cache)
     provenance = Provenance('simulated (backend estimates, full sensing, every 2nd step)',
-                            f'{seeds[0]}-{seeds[-1]}', _command(args), git_commit(), args.samples,
-                            len(calibration_errors.errors))
+                            f'{seeds[0]}-{seeds[-1]}', _command(args), git.commit, args.samples,
+                            len(calibration_errors.errors), git.dirty)
     calibration = fit(calibration_errors, fit_config(args.method), provenance)
     if args.save:
         write_to_card(card_path, calibration)
@@ -132,7 +134,9 @@ def _ethucy(args: argparse.Namespace) -> tuple[list, list[str], dict]:
     from dynoslam_predictor.calibration import ForecastErrors, Provenance, fit, write_to_card
     from dynoslam_predictor.ethucy import DT, FOLDS, default_data_dir, load_files, weights_dir
     from dynoslam_predictor.models import load_predictor
-    from dynoslam_predictor.training import git_commit
+    from dynoslam_predictor.provenance import git_state
+
+    git = git_state()  # read once, before any card (a tracked file) is rewritten
 
     data_dir = args.ethucy_data or default_data_dir()
     folds = args.folds or list(FOLDS)
@@ -154,7 +158,8 @@ def _ethucy(args: argparse.Namespace) -> tuple[list, list[str], dict]:
         print(f'[calibrate] fold {fold}: calibration on {len(spec.val)} val files', file=sys.stderr)
         calibration_errors = errors('val', spec.val, args.stride)
         provenance = Provenance(f'ETH/UCY fold {fold}, val files (one window in {args.stride})', ', '.join(spec.val),
-                                _command(args), git_commit(), args.samples, len(calibration_errors.errors))
+                                _command(args), git.commit, args.samples, len(calibration_errors.errors),
+                                git.dirty)
         calibration = fit(calibration_errors, fit_config(args.method), provenance)
         card_path = weights_dir(fold) / 'gat.json' if args.model == 'gat_stochastic' else weights_dir(fold) / 'mlp.json'
         if args.save:
