@@ -250,7 +250,7 @@ def test_train_command_fine_tunes_on_estimated_histories(directory: Path, tmp_pa
     args = argparse.Namespace(
         model='gat', data=directory, seed=1, out=tmp_path / 'tuned', limit=None, val_fraction=0.5, test_windows=0,
         max_minutes=1.0, max_steps=3, threads=1, no_progress=True, histories='estimated', init=tmp_path / 'init',
-        learning_rate=1e-4, workers=1,
+        learning_rate=1e-4, workers=1, engine='local', ray_address=None,
     )
     tuned = run_train(args)
     assert tuned['training']['horizon'] == 5 and tuned['training']['learning_rate'] == 1e-4

@@ -27,6 +27,7 @@ ROSDEP_KEYS = {
     'matplotlib': 'python3-matplotlib',
     'tqdm': 'python3-tqdm',
     'PIL': 'python3-pil',
+    'ray': 'python3-ray',
 }
 
 

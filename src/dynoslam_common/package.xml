@@ -16,6 +16,8 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
+  <!-- ray: PyPI only (no rosdep key; requirements.lock pins it); parallel.py imports it for engine ray only -->
+  <exec_depend>python3-ray</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 

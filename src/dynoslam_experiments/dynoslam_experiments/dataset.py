@@ -34,7 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput, StepInput
-from dynoslam_common.parallel import imap_episodes
+from dynoslam_common.parallel import LOCAL, EngineConfig, imap_episodes
 from dynoslam_experiments.closed_loop import ClosedLoopConfig, planner_obstacles, true_pedestrians
 from dynoslam_experiments.slam_evaluation import Recording
 from dynoslam_planner.mpc import MpcPlanner, PlannerConfig
@@ -256,11 +256,14 @@ def _read_manifest(directory: Path) -> dict:
 
 
 def generate(
-    out: Path, episodes: int, seed: int, workers: int, progress: bool = True, seeds: list[int] | None = None
+    out: Path, episodes: int, seed: int, workers: int, progress: bool = True, seeds: list[int] | None = None,
+    engine: EngineConfig = LOCAL,
 ) -> dict[str, object]:
     """Generate the dataset of seeds ``[seed, seed + episodes)`` into ``out``, resuming; counts and throughput.
 
     ``seeds`` restricts this run to part of the range (e.g. the test split); finished episodes are skipped.
+    The episodes run on ``workers`` processes of ``engine``; each writes its own files, so with Ray on a cluster
+    ``out`` must be on a file system every node mounts.
     """
     from tqdm import tqdm
 
@@ -278,7 +281,7 @@ def generate(
         total=len(wanted), initial=len(wanted) - len(todo), desc='generate', unit='episode', disable=not progress
     )
     try:
-        for info in imap_episodes(functools.partial(_write_episode, out=out), todo, workers):
+        for info in imap_episodes(functools.partial(_write_episode, out=out), todo, workers, engine):
             _record(manifest, info)
             written += 1
             bar.update()
@@ -297,6 +300,7 @@ def generate(
         'finished_in_dataset': len(manifest['status']),
         'status_counts': dict(Counter(manifest['status'].values())),
         'workers': workers,
+        'engine': engine.label,
         'wall_time_s': elapsed,
         'episodes_per_second': written / elapsed,
     }

@@ -26,7 +26,7 @@ from tqdm import tqdm
 from dynoslam_backend.graph import BackendConfig
 from dynoslam_backend.priors import track_histories
 from dynoslam_backend.slam import DynamicSlam
-from dynoslam_common.parallel import imap_episodes
+from dynoslam_common.parallel import LOCAL, EngineConfig, imap_episodes
 from dynoslam_experiments.slam_evaluation import Recording, true_future
 from dynoslam_predictor.evaluation import WindowSource
 from dynoslam_sim.sensors import SensorConfig
@@ -125,8 +125,11 @@ def cache_path(data_dir: Path, seeds: Sequence[int], config: ExtractionConfig) -
     return data_dir / 'estimated_histories' / f'{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz'
 
 
-def extract(data_dir: Path, seeds: Sequence[int], config: ExtractionConfig, workers: int = 1) -> HistoryWindows:
-    """Estimated-history windows of the dataset episodes ``seeds`` (cached; progress bar on stderr)."""
+def extract(
+    data_dir: Path, seeds: Sequence[int], config: ExtractionConfig, workers: int = 1, engine: EngineConfig = LOCAL
+) -> HistoryWindows:
+    """Estimated-history windows of the dataset episodes ``seeds`` (cached; progress bar on stderr), on ``workers``
+    processes of ``engine`` (Ray on a cluster: ``data_dir`` must be on a file system every node mounts)."""
     path = cache_path(data_dir, seeds, config)
     if path.is_file():
         print(f'[estimated] {len(seeds)} episodes from the cache {path}', file=sys.stderr)
@@ -134,7 +137,7 @@ def extract(data_dir: Path, seeds: Sequence[int], config: ExtractionConfig, work
     job = functools.partial(_extract_episode, data_dir=data_dir, config=config)
     bar = tqdm(total=len(seeds), desc='estimate histories', unit='episode', file=sys.stderr)
     parts: list = []
-    for windows in imap_episodes(job, seeds, workers):
+    for windows in imap_episodes(job, seeds, workers, engine):
         parts.extend(windows)
         bar.update()
     bar.close()

@@ -17,6 +17,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from dynoslam_common.parallel import add_engine_arguments, engine_config
 from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
 from dynoslam_experiments.report_page import headline, model_cards, render
 from dynoslam_experiments.report_runs import (
@@ -103,6 +104,7 @@ def add_report_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--closed-loop-seed', type=int, default=HELD_OUT_FIRST_SEED,
                         help='first closed-loop seed (default: the first held-out seed)')
     parser.add_argument('--workers', type=int, default=2)
+    add_engine_arguments(parser)
     parser.add_argument('--graph-eval', type=Path, metavar='FILE.json',
                         help='section 4b from `dynoslam graph-eval --write FILE.md` (its FILE.json): the node graph '
                         'beside the in-process loop on the same seeds')
@@ -122,6 +124,7 @@ def run_report_command(args: argparse.Namespace) -> dict[str, Any]:
         closed_loop_perceptions=tuple(args.closed_loop_perceptions),
         closed_loop_seed=args.closed_loop_seed,
         workers=args.workers,
+        engine=engine_config(args),
         sections=tuple(Section(section) for section in args.sections),
         graph_eval=args.graph_eval,
     )

@@ -759,7 +759,8 @@ def render(results: ReportResults, figures: Sequence[FigureFile], cards: Sequenc
         f'--closed-loop-episodes {settings.closed_loop_episodes} --closed-loop-crowds '
         f'{" ".join(c.option for c in settings.closed_loop_crowds)} --closed-loop-perceptions '
         f'{" ".join(settings.closed_loop_perceptions)} --closed-loop-seed {settings.closed_loop_seed} '
-        f'--workers {settings.workers}` on {written} in '
+        f'--workers {settings.workers}{" " + settings.engine.options if settings.engine.options else ""}` on '
+        f'{written} in '
         f'{wall.get("total", 0.0) / 60:.1f} min on {host.processor} ({host.cpus} cores, Python {host.python}); do '
         f'not edit by hand. Means over episodes with 95 % intervals; test split of the dataset, shipped weights. The '
         f"paper's numbers are quoted from its Table I.",

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from dynoslam_common.metrics import Percentiles
+from dynoslam_common.parallel import LOCAL, EngineConfig
 from dynoslam_common.records import NOT_STORED, from_json, to_json
 from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
 from dynoslam_experiments.report_references import Method
@@ -137,6 +138,7 @@ class ReportSettings:
     closed_loop_perceptions: tuple[str, ...] = CLOSED_LOOP_PERCEPTIONS
     closed_loop_seed: int = HELD_OUT_FIRST_SEED  # first seed; held out of every shipped model's data
     workers: int = 2
+    engine: EngineConfig = LOCAL  # where the workers run (the results do not depend on it)
     sections: tuple[Section, ...] = SECTIONS
     graph_eval: Path | None = None  # the JSON of ``dynoslam graph-eval --write FILE.md`` (FILE.json): section 4b
 
@@ -251,6 +253,7 @@ def backend_runs(settings: ReportSettings, degraded: bool, times: dict[str, floa
             data=settings.data,
             protocol='online' if degraded else 'both',
             workers=settings.workers,
+            engine=settings.engine,
             **sensing,
         )
         label = f'backend {method}' + (' degraded' if degraded else '')
@@ -273,6 +276,7 @@ def closed_loop_runs(settings: ReportSettings, times: dict[str, float]) -> list[
                     seed=settings.closed_loop_seed,
                     mean_only=variant.mean_only,
                     workers=settings.workers,
+                    engine=settings.engine,
                     scenario=crowd.family,
                     reaction=crowd.reaction,
                     pedestrians=crowd.pedestrians,

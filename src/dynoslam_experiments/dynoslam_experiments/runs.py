@@ -22,6 +22,7 @@ if TYPE_CHECKING:  # the experiments import GTSAM and CasADi: only when one runs
     from dynoslam_experiments.slam_evaluation import EpisodeMetrics
 
 from dynoslam_common.models import LEARNED_MODELS
+from dynoslam_common.parallel import LOCAL, EngineConfig
 from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
 from dynoslam_sim.scenario import Reaction, ScenarioConfig, ScenarioFamily
 
@@ -59,13 +60,15 @@ def machine() -> dict[str, Any]:
     return asdict(Machine.here())
 
 
-def map_with_progress[T](function: Callable[[int], T], seeds: list[int], workers: int, label: str) -> list[T]:
-    """``function`` over the seeds, in order, on ``workers`` processes, with a progress bar on stderr."""
+def map_with_progress[T](
+    function: Callable[[int], T], seeds: list[int], workers: int, label: str, engine: EngineConfig = LOCAL
+) -> list[T]:
+    """``function`` over the seeds, in order, on ``workers`` processes of ``engine``, with a progress bar on stderr."""
     from tqdm import tqdm
 
     from dynoslam_common.parallel import imap_episodes
 
-    episodes = imap_episodes(function, seeds, workers)
+    episodes = imap_episodes(function, seeds, workers, engine)
     return list(tqdm(episodes, total=len(seeds), desc=label, unit='episode', file=sys.stderr))
 
 
@@ -84,6 +87,7 @@ class BackendExperiment:
     field_of_view: float = FULL_FIELD_OF_VIEW
     miss_probability: float = 0.0
     workers: int = 1
+    engine: EngineConfig = LOCAL  # where the workers run (the results do not depend on it)
     landmarks: int | None = None  # static posts; None: the scenario's default (8), 0: none
     association: str = 'ids'  # ids: the sensor's; none: no ids, the backend associates (CLEAR-MOT scored)
 
@@ -126,7 +130,7 @@ def run_backend(experiment: BackendExperiment) -> tuple[list[EpisodeMetrics], Ba
 
         make_forecaster = partial(make_learned_forecaster, experiment.prior)
     episode = partial(evaluate_episode, config=config, make_forecaster=make_forecaster, load_recording=load_recording)
-    results = map_with_progress(episode, seeds, experiment.workers, f'evaluate {experiment.prior}')
+    results = map_with_progress(episode, seeds, experiment.workers, f'evaluate {experiment.prior}', experiment.engine)
     source = f'dataset {experiment.data} (test split)' if experiment.data else 'simulated (go-to-goal robot)'
     return results, BackendRun(experiment, source, (seeds[0], seeds[-1]), summarize(results, config.backend),
                                Machine.here())
@@ -150,6 +154,7 @@ class ClosedLoopExperiment:
     confidence: float | None = None  # None: the planner's default
     mean_only: bool = False  # learned forecasts without their covariance
     workers: int = 1
+    engine: EngineConfig = LOCAL  # where the workers run (the results do not depend on it)
     landmarks: int | None = None  # static posts; None: the scenario's default (8), 0: none
     command_delay_ticks: int = 1  # ticks between the state a command is planned from and its effect (the graph's)
 
@@ -178,6 +183,6 @@ def run_closed_loop(experiment: ClosedLoopExperiment) -> tuple[list[ClosedLoopEp
     seeds = list(range(experiment.seed, experiment.seed + experiment.episodes))
     episode = partial(run_episode, config=config, make_forecaster=make_forecaster)
     label = f'closed-loop {experiment.predictor} {experiment.perception} {experiment.scenario}/{experiment.reaction}'
-    results = map_with_progress(episode, seeds, experiment.workers, label)
+    results = map_with_progress(episode, seeds, experiment.workers, label, experiment.engine)
     return results, ClosedLoopRun(experiment, planner.confidence, (seeds[0], seeds[-1]), summarize(results),
                                   Machine.here())

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from dynoslam_common.models import LEARNED_MODELS
+from dynoslam_common.parallel import EngineUnavailable, add_engine_arguments, engine_config
 from dynoslam_common.readiness import DEFAULT_READY_TIMEOUT_S
 from dynoslam_common.ros_env import Discovery
 from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
@@ -291,7 +292,8 @@ def _run_settings(run: Any) -> dict[str, Any]:
     from dynoslam_common.records import to_json
 
     stored = to_json(run)
-    settings = {**stored['experiment'], **{k: v for k, v in stored.items() if not isinstance(v, dict)}}
+    experiment = stored['experiment'] | {'engine': run.experiment.engine.label}
+    settings = {**experiment, **{k: v for k, v in stored.items() if not isinstance(v, dict)}}
     return settings | stored['machine']
 
 
@@ -302,8 +304,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     experiment = BackendExperiment(
         prior=args.prior, episodes=args.episodes, seed=args.seed, data=args.data, protocol=args.protocol,
         window=args.window, huber=args.huber, pedestrians=args.pedestrians, field_of_view=args.field_of_view,
-        miss_probability=args.miss_probability, workers=args.workers, landmarks=args.landmarks,
-        association=args.association,
+        miss_probability=args.miss_probability, workers=args.workers, engine=engine_config(args),
+        landmarks=args.landmarks, association=args.association,
     )
     if args.prior in LEARNED_MODELS and args.protocol != 'online':
         print('[dynoslam evaluate] learned priors: online protocol only (the windowed solver has no predictor)')
@@ -345,7 +347,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
 
     experiment = ClosedLoopExperiment(
         perception=args.perception, predictor=args.predictor, episodes=args.episodes, seed=args.seed,
-        confidence=args.confidence, mean_only=args.mean_only, workers=args.workers,
+        confidence=args.confidence, mean_only=args.mean_only, workers=args.workers, engine=engine_config(args),
         scenario=ScenarioFamily(args.scenario), reaction=Reaction(args.reaction), pedestrians=args.pedestrians,
         landmarks=args.landmarks, command_delay_ticks=args.command_delay_ticks,
     )
@@ -405,6 +407,7 @@ def _episode_options(parser: argparse.ArgumentParser, episodes: int) -> None:
     parser.add_argument('--seed', type=non_negative_int, default=0,
                         help='first episode seed (episodes use seed, seed+1, ...)')
     parser.add_argument('--workers', type=positive_int, default=1, help='processes (in-process evaluation)')
+    add_engine_arguments(parser)
 
 
 def _run_package_command(args: argparse.Namespace) -> int:
@@ -591,7 +594,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         _announce(name, args)
         return args.handler(args)
-    except UsageError as error:
+    except (UsageError, EngineUnavailable) as error:
         if debug:
             raise
         print(f'dynoslam {name}: error: {error}', file=sys.stderr)

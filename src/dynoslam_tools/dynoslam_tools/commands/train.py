@@ -9,6 +9,7 @@ from pathlib import Path
 
 import torch
 
+from dynoslam_common.parallel import add_engine_arguments, engine_config
 from dynoslam_experiments.dataset import episode_path, load_trajectories, split_seeds
 from dynoslam_experiments.estimated import ExtractionConfig, extract
 from dynoslam_predictor.models import WEIGHTS_DIR
@@ -42,6 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '--learning-rate', type=positive_float, help='default: the configuration\'s (or the init card\'s)'
     )
     parser.add_argument('--workers', type=positive_int, default=1, help='processes estimating histories (default 1)')
+    add_engine_arguments(parser)
     parser.add_argument('--threads', type=positive_int, default=1, help='torch threads (default 1)')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
 
@@ -65,6 +67,7 @@ def seed_ranges(seeds: list[int]) -> str:
 
 def run(args: argparse.Namespace) -> dict:
     """``dynoslam train``: train on ``--data``'s train split, evaluate on its test split, save; the card."""
+    engine = engine_config(args)
     torch.set_num_threads(args.threads)
     seeds = generated_seeds(args.data, 'train', args.limit)
     split = len(seeds) - max(1, round(args.val_fraction * len(seeds)))
@@ -84,7 +87,7 @@ def run(args: argparse.Namespace) -> dict:
     extraction = ExtractionConfig(config.history, config.horizon)
     if args.histories == 'estimated':
         parts = (seeds[:split], seeds[split:])
-        train_data, val_data = (extract(args.data, part, extraction, args.workers) for part in parts)
+        train_data, val_data = (extract(args.data, part, extraction, args.workers, engine) for part in parts)
     else:
         scenes = load_trajectories(args.data, 'train', args.limit)
         train_data, val_data = scenes[:split], scenes[split:]
@@ -101,7 +104,7 @@ def run(args: argparse.Namespace) -> dict:
         card['data']['test_seeds'] = seed_ranges(test_seeds)
         card['metrics']['test'] = test_metrics(predictor, card, load_trajectories(args.data, 'test'), args.test_windows)
         if args.histories == 'estimated':
-            test_data = extract(args.data, test_seeds, extraction, args.workers)
+            test_data = extract(args.data, test_seeds, extraction, args.workers, engine)
             card['metrics']['test_estimated'] = test_metrics(predictor, card, test_data, args.test_windows)
     save(predictor, card, args.out, args.model)
     return card
