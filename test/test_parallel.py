@@ -77,7 +77,6 @@ def episode(seed):
     return to_json(run_episode(seed, CONFIG)), threads, os.getpid()
 
 if __name__ == '__main__':
-    import ray
     runs = {}
     for engine, workers in ((EngineConfig(), 1), (EngineConfig(Engine.RAY), 2)):
         results = list(imap_episodes(episode, SEEDS, workers, engine))
@@ -86,7 +85,10 @@ if __name__ == '__main__':
             'threads': [r[1] for r in results],
             'pids': [r[2] for r in results],
         }
-    print(json.dumps({'runs': runs, 'cpus': ray.cluster_resources().get('CPU'), 'driver': os.getpid()}))
+    import ray  # imported by the pool
+
+    gcs = ray.get_runtime_context().gcs_address
+    print(json.dumps({'runs': runs, 'cpus': ray.cluster_resources().get('CPU'), 'driver': os.getpid(), 'gcs': gcs}))
 '''
 
 
@@ -108,6 +110,7 @@ def test_ray_gives_the_local_engines_episodes_in_seed_order(tmp_path: Path) -> N
     assert all(e['path_length'] > 0.5 for e in episodes)  # a simulated second of driving, not empty results
     assert ray['threads'] == local['threads']  # Ray sets no OMP_NUM_THREADS of its own
     assert out['cpus'] == 2.0 and out['driver'] not in ray['pids']
+    assert out['gcs'].startswith('127.0.0.1:')  # a local instance stays on loopback
 
 
 BUSY_RAY = '''
@@ -122,10 +125,11 @@ def work(seed, directory):
     return seed
 
 if __name__ == '__main__':
-    import ray
     try:
         list(imap_episodes(partial(work, directory=sys.argv[1]), range(4), 2, EngineConfig(Engine.RAY)))
     except KeyboardInterrupt:
+        import ray
+
         print('interrupted', ray.is_initialized(), flush=True)
         sys.exit(130)
 '''

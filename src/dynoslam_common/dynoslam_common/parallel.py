@@ -10,9 +10,11 @@ default, unchanged). A sweep of thousands of episodes (a dataset, the report's c
 than one machine has; Ray is the usual cluster engine of robot learning, and since episodes are independent,
 seeded and ROS-free, one task per seed is all it needs: results come back in seed order and identical to the
 local pool's (the test compares them number for number). ray is imported only when ``Engine.RAY`` runs
-(importing it takes about 0.4-0.9 s), and the Ray instance is started (or the cluster joined) once per process
-and reused by every later pool of that process: starting one took 4 s on the loaded 2-core machine, and the
-report runs about fifty pools.
+(0.4-0.9 s to import, 255 MB installed), and the Ray instance is started (or the cluster joined) once per
+process and kept for every later pool of that process, whose workers then stay warm: on the 2-core machine
+under a load average of 21, four 1 s closed-loop episodes took 17 s on a fresh 2-worker local pool (spawning
+and importing dominate), 31 s on the first Ray pool (starting the instance) and 2.5 s on the second (the
+report runs about fifty pools in one process).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import multiprocessing
 import os
 import signal
 import socket
+import sys
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from enum import StrEnum
@@ -33,7 +36,9 @@ THREAD_VARIABLES = ('OMP_NUM_THREADS', 'MKL_NUM_THREADS', 'OPENBLAS_NUM_THREADS'
 RAY_THREAD_DEFAULTS = 'RAY_NUM_THREADS_ENV_VARS'
 """Ray sets each variable named here to a task's CPUs (1) when it is unset; empty: Ray sets none, so a Ray
 worker's torch picks its threads as a local pool worker's does (checked by the test)."""
-LOOPBACK = '127.0.0.1'
+RAY_LOCAL_ONLY = 'RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER'
+"""Ray's switch of multi-node mode, read when ray is imported; '0': every server of the instance on 127.0.0.1
+(measured with ``ss -ltn``; else they listen on every interface and Ray addresses itself by the network IP)."""
 CONNECT_TIMEOUT_S = 5.0  # to open a TCP connection to a cluster's address: ray.init alone retries for minutes
 
 
@@ -141,10 +146,9 @@ def _missing_ray() -> EngineUnavailable:
 
 
 def _check_reachable(address: str) -> None:
-    """A TCP connection to ``address`` (HOST:PORT, or ray://HOST:PORT) within ``CONNECT_TIMEOUT_S``."""
-    target = address.removeprefix('ray://')
-    host, _, port = target.rpartition(':')
-    if target == 'auto':
+    """A TCP connection to ``address`` (HOST:PORT) within ``CONNECT_TIMEOUT_S``."""
+    host, _, port = address.rpartition(':')
+    if address == 'auto':
         return  # Ray finds the cluster started on this machine (or RAY_ADDRESS) itself
     if not host or not port.isdigit():
         raise EngineUnavailable(f'Ray address {address!r} is not HOST:PORT (e.g. 192.0.2.1:6379)')
@@ -158,8 +162,10 @@ def _check_reachable(address: str) -> None:
 # -- Ray ------------------------------------------------------------------------------------------------------
 
 
-def _ray() -> Any:
-    """The ray module, imported here only: nothing else pays its import time."""
+def _ray(local: bool) -> Any:
+    """The ray module, imported here only: nothing else pays its import time; ``local``: loopback only."""
+    if local and 'ray' not in sys.modules:
+        os.environ[RAY_LOCAL_ONLY] = '0'  # the project's rule for DDS too: nothing local listens on the network
     try:
         import ray
     except ImportError:
@@ -180,8 +186,8 @@ def _connect(ray: Any, workers: int, config: EngineConfig) -> None:
     runtime_env = {'env_vars': _worker_environment()}
     common = {'runtime_env': runtime_env, 'logging_level': 'warning', 'log_to_driver': True}
     if config.ray_address is None:
-        # on loopback, as the project's DDS: nothing of a local instance listens on the network
-        ray.init(num_cpus=workers, include_dashboard=False, _node_ip_address=LOOPBACK, **common)  # stopped at exit
+        # 'local': a new instance even where `ray start` left one (ray.init() alone would join it); stopped at exit
+        ray.init(address='local', num_cpus=workers, include_dashboard=False, **common)
         return
     _check_reachable(config.ray_address)
     try:
@@ -206,7 +212,7 @@ def _ray_episodes[Result](
     instance with it, if this process started it; on any other exception or an early stop the tasks are
     cancelled and the connection kept for the next pool.
     """
-    ray = _ray()
+    ray = _ray(local=config.ray_address is None)
     _connect(ray, max(workers, 1), config)
     task = ray.remote(num_cpus=1)(_call)
     shipped = ray.put(function)
