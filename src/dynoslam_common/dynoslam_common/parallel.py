@@ -39,6 +39,7 @@ worker's torch picks its threads as a local pool worker's does (checked by the t
 RAY_LOCAL_ONLY = 'RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER'
 """Ray's switch of multi-node mode, read when ray is imported; '0': every server of the instance on 127.0.0.1
 (measured with ``ss -ltn``; else they listen on every interface and Ray addresses itself by the network IP)."""
+RAY_USAGE_STATS = 'RAY_USAGE_STATS_ENABLED'  # '0': a Ray instance started here reports no usage statistics
 CONNECT_TIMEOUT_S = 5.0  # to open a TCP connection to a cluster's address: ray.init alone retries for minutes
 
 
@@ -166,6 +167,7 @@ def _ray(local: bool) -> Any:
     """The ray module, imported here only: nothing else pays its import time; ``local``: loopback only."""
     if local and 'ray' not in sys.modules:
         os.environ[RAY_LOCAL_ONLY] = '0'  # the project's rule for DDS too: nothing local listens on the network
+    os.environ.setdefault(RAY_USAGE_STATS, '0')
     try:
         import ray
     except ImportError:
@@ -180,7 +182,7 @@ def _worker_environment() -> dict[str, str]:
 
 def _connect(ray: Any, workers: int, config: EngineConfig) -> None:
     """Start a Ray instance of ``workers`` CPUs, or join the cluster at ``config.ray_address``: once per process,
-    the next pools reuse the connection."""
+    the next pools reuse the connection (and a local instance's CPUs: the commands keep one ``--workers``)."""
     if ray.is_initialized():
         return
     runtime_env = {'env_vars': _worker_environment()}
