@@ -22,7 +22,7 @@ if TYPE_CHECKING:  # the experiments import GTSAM and CasADi: only when one runs
     from dynoslam_experiments.slam_evaluation import EpisodeMetrics
 
 from dynoslam_common.models import LEARNED_MODELS
-from dynoslam_common.parallel import LOCAL, EngineConfig
+from dynoslam_common.parallel import LOCAL, EngineConfig, imap_episodes
 from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
 from dynoslam_sim.scenario import Reaction, ScenarioConfig, ScenarioFamily
 
@@ -65,8 +65,6 @@ def map_with_progress[T](
 ) -> list[T]:
     """``function`` over the seeds, in order, on ``workers`` processes of ``engine``, with a progress bar on stderr."""
     from tqdm import tqdm
-
-    from dynoslam_common.parallel import imap_episodes
 
     episodes = imap_episodes(function, seeds, workers, engine)
     return list(tqdm(episodes, total=len(seeds), desc=label, unit='episode', file=sys.stderr))
