@@ -14,7 +14,8 @@ local pool's (the test compares them number for number). ray is imported only wh
 process and kept for every later pool of that process, whose workers then stay warm: on the 2-core machine
 under a load average of 21, four 1 s closed-loop episodes took 17 s on a fresh 2-worker local pool (spawning
 and importing dominate), 31 s on the first Ray pool (starting the instance) and 2.5 s on the second (the
-report runs about fifty pools in one process).
+report runs about fifty pools in one process); 20 closed-loop episodes of the default crowd on 2 workers took
+139 s on the local pool and 114 s on Ray under a load of 23-26, with the same numbers (all but solve times).
 """
 
 from __future__ import annotations
