@@ -14,15 +14,17 @@ RUNNING: list[CliProcess] = []  # every process started by a test; conftest ends
 
 
 class CliProcess:
-    """Runs ``python -m dynoslam_tools.cli ARGS`` and collects its merged output line by line.
+    """Runs ``python -m dynoslam_tools.cli ARGS`` (or another ``module``) and collects its merged output line by line.
 
     A test that fails before it stops its process would leave it running (a recorder spinning for the rest of
     the session was found so): ``end_survivors`` (called by conftest after every test) kills what is left.
     """
 
-    def __init__(self, args: list[str], env: dict[str, str], cwd: Path | None = None) -> None:
+    def __init__(
+        self, args: list[str], env: dict[str, str], cwd: Path | None = None, module: str = 'dynoslam_tools.cli'
+    ) -> None:
         self.process = subprocess.Popen(
-            [sys.executable, '-m', 'dynoslam_tools.cli', *args],
+            [sys.executable, '-m', module, *args],
             env=env,
             cwd=cwd,
             text=True,

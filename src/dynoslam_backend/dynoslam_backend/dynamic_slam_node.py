@@ -40,6 +40,7 @@ from dynoslam_common.node_runner import run_node
 from dynoslam_common.outbox import Outbox
 from dynoslam_common.parameters import declare_defaults
 from dynoslam_common.prediction_messages import prediction_markers, predictions_message
+from dynoslam_common.publisher_watch_hook import watch_publishers
 from dynoslam_common.qos import STEP_QOS, AnyPublisherSubscription, reliable
 from dynoslam_common.readiness_hook import announce_when_matched
 from dynoslam_common.ros_time import from_stamp
@@ -162,6 +163,7 @@ class DynamicSlamNode(Node):
             )
         ]
         self.create_timer(CHECK_PERIOD_S, self.on_check, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        watch_publishers(self, [subscription.topic_name for subscription in inputs])  # a second simulator?
         announce_when_matched(self, inputs, f'motion prior {p["motion_prior"]}')  # the launcher's start signal
         self.get_logger().info(
             f'initial pose {self.initial_pose}, motion prior {p["motion_prior"]}, window {p["window_steps"]} steps'

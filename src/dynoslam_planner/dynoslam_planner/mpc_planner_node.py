@@ -34,6 +34,7 @@ from rclpy.node import Node
 from dynoslam_common.forecasts import PedestrianForecast, static_obstacle
 from dynoslam_common.node_runner import run_node
 from dynoslam_common.parameters import declare_defaults
+from dynoslam_common.publisher_watch_hook import watch_publishers
 from dynoslam_common.qos import SENSOR_QOS, STEP_QOS, AnyPublisherSubscription, publisher_events, reliable
 from dynoslam_common.readiness_hook import announce_when_matched
 from dynoslam_common.ros_geometry import quaternion_yaw
@@ -129,6 +130,7 @@ class MpcPlannerNode(Node):
             )
         ]
         inputs = self.inputs
+        watch_publishers(self, [subscription.topic_name for subscription in inputs])  # a second backend/predictor?
         self.create_subscription(AgentStateArray, 'slam/landmarks', self.on_landmarks, STEP_QOS)  # optional
         self.create_timer(1.0 / p['rate'], self.on_timer)
         self.get_logger().info(f'goal {self.goal}, rate {p["rate"]} Hz')

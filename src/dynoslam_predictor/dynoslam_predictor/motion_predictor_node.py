@@ -42,6 +42,7 @@ from dynoslam_common.outbox import Outbox
 from dynoslam_common.padding import padded
 from dynoslam_common.parameters import declare_defaults
 from dynoslam_common.prediction_messages import prediction_markers, predictions_message
+from dynoslam_common.publisher_watch_hook import watch_publishers
 from dynoslam_common.qos import STEP_QOS, AnyPublisherSubscription, publisher_events, reliable
 from dynoslam_common.readiness_hook import announce_when_matched
 from dynoslam_common.ros_time import from_stamp
@@ -126,6 +127,7 @@ class MotionPredictorNode(Node):
             )
         ]
         inputs = self.inputs
+        watch_publishers(self, [subscription.topic_name for subscription in inputs])  # a second backend?
         self.create_service(Predict, 'predict', self.on_predict)
         self.get_logger().info(
             f'model {self.core.predictor.name}, horizon {p["horizon"]}, {p["num_samples"]} samples if stochastic'

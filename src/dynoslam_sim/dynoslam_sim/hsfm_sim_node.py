@@ -14,6 +14,7 @@ from visualization_msgs.msg import MarkerArray
 
 from dynoslam_common.node_runner import EpisodeNode, run_node, unacknowledged
 from dynoslam_common.parameters import declare_defaults
+from dynoslam_common.publisher_watch_hook import watch_publishers
 from dynoslam_common.qos import SENSOR_QOS, STEP_QOS
 from dynoslam_common.readiness import START_SIGNAL, announce_ready
 from dynoslam_common.subscribers import SubscriberWait
@@ -80,6 +81,7 @@ class HsfmSimNode(EpisodeNode):
         self.truth_pub = self.create_publisher(AgentStateArray, 'ground_truth', STEP_QOS)
         self.markers_pub = self.create_publisher(MarkerArray, 'sim/markers', SENSOR_QOS)
         self.create_subscription(Twist, 'cmd_vel', self.on_cmd_vel, COMMAND_QOS)
+        watch_publishers(self, ['cmd_vel'])  # a second planner driving this robot?
         period = self.sim.tick_period_ns * 1e-9 / p['real_time_factor']
         self.timer = self.create_timer(period, self.on_tick)
         self.get_logger().info(
