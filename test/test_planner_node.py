@@ -190,3 +190,23 @@ def test_static_landmarks_become_standing_obstacles() -> None:
     assert post.pedestrian == 500001 and post.dt == config.dt and post.means.shape == (config.horizon, 2)
     np.testing.assert_array_equal(post.means, np.tile([1.0, -2.0], (config.horizon, 1)))
     np.testing.assert_array_equal(post.covariances[-1], [[0.01, 0.0], [0.0, 0.02]])
+
+
+def test_the_cvm_fallback_forecasts_the_backends_pedestrians_at_constant_velocity() -> None:
+    from dynoslam_common.forecasts import CVM_ACCELERATION_DENSITY
+    from dynoslam_msgs.msg import AgentState, AgentStateArray
+    from dynoslam_planner.mpc import PlannerConfig
+    from dynoslam_planner.mpc_planner_node import cvm_obstacles_of
+
+    config = PlannerConfig()
+    message = AgentStateArray()
+    walker = AgentState(id=4, covariance=[0.01, 0.0, 0.0, 0.01])
+    walker.position.x, walker.velocity.x = 1.0, 0.5
+    broken = AgentState(id=5)
+    broken.position.x = float('nan')
+    message.agents = [walker, broken]
+    [forecast] = cvm_obstacles_of(message, config)  # the non-finite one is left out
+    t = config.dt * config.horizon
+    assert forecast.pedestrian == 4 and forecast.horizon == config.horizon
+    assert forecast.means[-1] == pytest.approx([1.0 + 0.5 * t, 0.0])
+    assert forecast.covariances[-1][0, 0] == pytest.approx(0.01 + CVM_ACCELERATION_DENSITY * t**3 / 3)

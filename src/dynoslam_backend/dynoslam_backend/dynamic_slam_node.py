@@ -163,11 +163,23 @@ class DynamicSlamNode(Node):
             )
         ]
         self.create_timer(CHECK_PERIOD_S, self.on_check, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.add_post_set_parameters_callback(self.on_parameters)  # initial_pose of the next timeline
         watch_publishers(self, [subscription.topic_name for subscription in inputs])  # a second simulator?
         announce_when_matched(self, inputs, f'motion prior {p["motion_prior"]}')  # the launcher's start signal
         self.get_logger().info(
             f'initial pose {self.initial_pose}, motion prior {p["motion_prior"]}, window {p["window_steps"]} steps'
         )
+
+    def on_parameters(self, parameters: list[Any]) -> None:
+        """A new ``initial_pose`` (set while running: the soak's next episode) starts the next timeline (reset)."""
+        for parameter in parameters:
+            if parameter.name == 'initial_pose':
+                pose = tuple(float(v) for v in parameter.value)
+                if len(pose) != 3 or not np.isfinite(pose).all():
+                    self.get_logger().warning(f'ignoring initial_pose {pose}: it must be [x, y, theta], finite')
+                    continue
+                self.initial_pose = pose
+                self.get_logger().info(f'initial pose of the next timeline: {pose}')
 
     def warn(self, text: str, cause: object = None) -> None:
         """A warning throttled per cause (by default the text with its numbers masked), counting the hidden."""

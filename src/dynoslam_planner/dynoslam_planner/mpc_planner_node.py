@@ -7,8 +7,12 @@ Every ``1 / rate`` s of the node clock (sim time under the launcher) it publishe
   and the predictions at most ``max_forecast_age`` old: a forecast stamped t0 used at tick time t plans with
   its steps from t on (shifted by its age t - t0, interpolated, extrapolated past its last step:
   :mod:`dynoslam_planner.forecast_age`), so a late forecast keeps the robot moving;
-* zero (stop, with a throttled warning) if the pose is older than ``pose_timeout`` or missing, if the
-  predictions are older than ``max_forecast_age`` or missing (unknown pedestrians: no trust, no motion),
+* with ``cvm_fallback``, when the predictions are older than ``max_forecast_age`` or missing (the predictor
+  died or is restarting) but the backend's ``slam/pedestrians`` are that fresh: constant-velocity forecasts of
+  them (:func:`dynoslam_common.forecasts.constant_velocity`, their position covariance, the shared
+  acceleration density), shifted by their age like a late forecast; ``planner/status`` says "CVM fallback";
+* zero (stop, with a throttled warning) if the pose is older than ``pose_timeout`` or missing, if neither
+  predictions nor (with the fallback) pedestrians are that fresh (unknown pedestrians: no trust, no motion),
   or once the estimated pose is within ``goal_radius`` of the goal (the core's ``stop_radius``);
 * zero if the core's command is not finite (it never should be): nothing non-finite is ever published.
 
@@ -16,6 +20,9 @@ Predictions: each ``PedestrianPrediction`` becomes an :class:`PedestrianForecast
 4·T row-major). One with non-finite values, a covariance of the wrong size or a ``dt`` other than the
 planner's is dropped with a warning; at each tick every obstacle is brought to the horizon from the tick's
 time (one with fewer steps goes on with its last velocity).
+
+``goal`` can be set while the node runs (``ros2 param set``, the soak's next episode): the pose and forecasts
+of the old goal's episode are forgotten with it.
 
 Static landmarks (posts) on ``slam/landmarks``, when the backend publishes them, are kept clear of as standing
 obstacles with their estimated covariance (the last message; optional: the planner never waits for them).
@@ -30,8 +37,9 @@ from typing import Any
 import numpy as np
 from geometry_msgs.msg import PoseWithCovarianceStamped, Twist
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 
-from dynoslam_common.forecasts import PedestrianForecast, static_obstacle
+from dynoslam_common.forecasts import CVM_ACCELERATION_DENSITY, PedestrianForecast, constant_velocity, static_obstacle
 from dynoslam_common.node_runner import run_node
 from dynoslam_common.parameters import declare_defaults
 from dynoslam_common.publisher_watch_hook import watch_publishers
@@ -97,6 +105,28 @@ def static_obstacles_of(message: AgentStateArray, config: PlannerConfig) -> list
     return obstacles
 
 
+def cvm_obstacles_of(message: AgentStateArray, config: PlannerConfig) -> list[PedestrianForecast]:
+    """Constant-velocity forecasts (the planner's horizon and dt) of the message's finite pedestrians.
+
+    The message carries each position covariance, not the velocity's: the velocity counts as exact and the
+    shared white-noise acceleration (``CVM_ACCELERATION_DENSITY``) is what grows the uncertainty.
+    """
+    agents = [
+        a for a in message.agents
+        if all(math.isfinite(v) for v in (a.position.x, a.position.y, a.velocity.x, a.velocity.y, *a.covariance))
+    ]
+    if not agents:
+        return []
+    positions = np.array([(a.position.x, a.position.y) for a in agents])
+    velocities = np.array([(a.velocity.x, a.velocity.y) for a in agents])
+    covariances = np.array([np.reshape(a.covariance, (2, 2)) for a in agents])
+    means, forecast_covariances = constant_velocity(
+        positions, velocities, config.horizon, config.dt, CVM_ACCELERATION_DENSITY, covariances
+    )
+    pairs = zip(agents, means, forecast_covariances, strict=True)
+    return [PedestrianForecast(int(a.id), config.dt, m, c) for a, m, c in pairs]
+
+
 class MpcPlannerNode(Node):
     """Subscribes ``slam/robot_pose`` and ``predictions``; publishes ``cmd_vel`` at ``rate``."""
 
@@ -112,6 +142,8 @@ class MpcPlannerNode(Node):
         self.obstacles: list[PedestrianForecast] | None = None
         self.predictions_stamp_ns = 0
         self.static_obstacles: list[PedestrianForecast] = []  # the last slam/landmarks
+        self.cvm_obstacles: list[PedestrianForecast] | None = None  # CVM of the last slam/pedestrians (fallback)
+        self.pedestrians_stamp_ns = 0
         self.command = (0.0, 0.0)  # last published (v, omega), the core's current command
         self.last_plan = None
         log = self.get_logger().error
@@ -132,6 +164,9 @@ class MpcPlannerNode(Node):
         inputs = self.inputs
         watch_publishers(self, [subscription.topic_name for subscription in inputs])  # a second backend/predictor?
         self.create_subscription(AgentStateArray, 'slam/landmarks', self.on_landmarks, STEP_QOS)  # optional
+        if p['cvm_fallback']:  # optional too: only used when the predictions are late or missing
+            self.create_subscription(AgentStateArray, 'slam/pedestrians', self.on_pedestrians, STEP_QOS)
+        self.add_post_set_parameters_callback(self.on_parameters)
         self.create_timer(1.0 / p['rate'], self.on_timer)
         self.get_logger().info(f'goal {self.goal}, rate {p["rate"]} Hz')
         warm = warm_up(self.core, self.goal)  # before the first tick
@@ -161,6 +196,23 @@ class MpcPlannerNode(Node):
     def on_landmarks(self, message: AgentStateArray) -> None:
         self.static_obstacles = static_obstacles_of(message, self.core.config)
 
+    def on_pedestrians(self, message: AgentStateArray) -> None:
+        self.cvm_obstacles = cvm_obstacles_of(message, self.core.config)
+        self.pedestrians_stamp_ns = from_stamp(message.header.stamp)
+
+    def on_parameters(self, parameters: list[Parameter]) -> None:
+        """A new ``goal`` (a new episode): taken, the old episode's pose and forecasts forgotten; a bad one ignored."""
+        for parameter in parameters:
+            if parameter.name == 'goal':
+                goal = [float(v) for v in parameter.value]
+                if len(goal) != 2 or not all(math.isfinite(v) for v in goal):
+                    self.get_logger().warning(f'ignoring the new goal {goal}: it must be [x, y], finite')
+                    continue
+                self.goal = (goal[0], goal[1])
+                self.pose = self.obstacles = self.cvm_obstacles = None
+                self.static_obstacles = []
+                self.get_logger().info(f'new goal {self.goal}')
+
     def decide(self, now_ns: int, status: PlannerStatus) -> tuple[float, float]:
         """The command of this tick (zero with a warning on every fallback); fills in ``status``."""
         max_age = self.params['max_forecast_age']
@@ -180,17 +232,23 @@ class MpcPlannerNode(Node):
         config, aged = self.core.config, None
         if self.obstacles is not None:
             aged = forecast_at(self.obstacles, status.forecast_age, config.dt, config.horizon, max_age)
+        late = ('no predictions' if self.obstacles is None
+                else f'predictions {status.forecast_age:.2f} s old, more than {max_age:.2f} s')
+        fallback = ''
+        if aged is None and self.cvm_obstacles is not None:  # the backend's pedestrians, constant velocity
+            age = (now_ns - self.pedestrians_stamp_ns) * 1e-9
+            aged = forecast_at(self.cvm_obstacles, age, config.dt, config.horizon, max_age)
+            fallback = f'CVM fallback ({late}): '
+            if aged is not None:
+                self.warn(f'{late}: CVM fallback on slam/pedestrians')
         if aged is None:
-            status.message = (
-                'no predictions (pedestrians unknown): stopping' if self.obstacles is None
-                else f'predictions {status.forecast_age:.2f} s old, more than {max_age:.2f} s: stopping'
-            )
+            status.message = f'{late}{" (pedestrians unknown)" if self.obstacles is None else ""}: stopping'
             self.warn(status.message)
             return 0.0, 0.0
         status.forecast_shift, status.obstacles = aged.shift, len(aged.obstacles) + len(self.static_obstacles)
         plan = self.core.plan(self.pose, self.goal, aged.obstacles + self.static_obstacles, self.command)
         self.last_plan = plan
-        status.solve_time, status.message = plan.solve_time_s, plan.message
+        status.solve_time, status.message = plan.solve_time_s, fallback + plan.message
         status.status = {
             PlanStatus.OPTIMAL: PlannerStatus.OPTIMAL,
             PlanStatus.FALLBACK: PlannerStatus.FALLBACK,
