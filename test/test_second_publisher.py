@@ -8,29 +8,44 @@ from rclpy.node import Node
 
 from dynoslam_common.qos import STEP_QOS
 from dynoslam_common.readiness import READY_MARK
-from dynoslam_common.second_publisher import REPEAT_S, PublisherWatch, extra_publisher_warning
+from dynoslam_common.second_publisher import REPEAT_S, STALE_GRACE_S, PublisherWatch, extra_publisher_warning
 from dynoslam_msgs.msg import RangeBearingArray
+
+SIM, PLAYER = '/hsfm_sim', '/bag_player'
 
 
 def test_one_publisher_is_fine_whoever_it_is_and_two_are_named_with_the_domain() -> None:
-    assert extra_publisher_warning('/detections', 0, 7) is None
-    assert extra_publisher_warning('/detections', 1, 7) is None  # the simulator, or a replayed bag
-    text = extra_publisher_warning('/detections', 2, 7)
+    assert extra_publisher_warning('/detections', [], 7) is None
+    assert extra_publisher_warning('/detections', [SIM], 7) is None
+    assert extra_publisher_warning('/detections', [PLAYER], 7) is None  # a replayed bag: legitimate alone
+    text = extra_publisher_warning('/detections', [SIM, PLAYER], 7)
     assert text is not None and text.startswith('2 publishers on /detections: another graph on this ROS domain?')
-    assert 'ROS_DOMAIN_ID=7' in text
-    assert extra_publisher_warning('/clock', 2, 7, expected=2) is None
+    assert 'ROS_DOMAIN_ID=7' in text and '/bag_player, /hsfm_sim' in text
+    assert extra_publisher_warning('/clock', [SIM, PLAYER], 7, expected=2) is None
 
 
 def test_the_watch_warns_once_per_topic_and_period_and_counts_what_it_hid() -> None:
     watch = PublisherWatch(domain_id=3)
-    assert watch.check({'/odom': 1, '/detections': 1}, 0.0) == []
-    first = watch.check({'/odom': 1, '/detections': 2}, 1.0)
+    assert watch.check({'/odom': [SIM], '/detections': [SIM]}, 0.0) == []
+    first = watch.check({'/odom': [SIM], '/detections': [SIM, PLAYER]}, 1.0)
     assert len(first) == 1 and first[0].startswith('2 publishers on /detections')
-    assert watch.check({'/odom': 2, '/detections': 3}, 2.0)[0].startswith('2 publishers on /odom')  # its own cause
+    both = watch.check({'/odom': [SIM, PLAYER], '/detections': [SIM, PLAYER, '/mine']}, 2.0)
+    assert len(both) == 1 and both[0].startswith('2 publishers on /odom')  # its own cause; /detections throttled
     for now in range(3, 20):
-        assert watch.check({'/odom': 1, '/detections': 2}, float(now)) == []  # throttled: still there
-    again = watch.check({'/detections': 2}, 1.0 + REPEAT_S)
+        assert watch.check({'/odom': [SIM], '/detections': [SIM, PLAYER]}, float(now)) == []  # still there
+    again = watch.check({'/detections': [SIM, PLAYER]}, 1.0 + REPEAT_S)
     assert len(again) == 1 and again[0].endswith('(and 18 more like it since the last warning)')
+
+
+def test_a_restarted_node_listed_twice_is_named_only_if_that_outlasts_a_dds_lease() -> None:
+    watch = PublisherWatch(domain_id=3)
+    assert watch.check({'/predictions': ['/motion_predictor', '/motion_predictor']}, 0.0) == []
+    assert watch.check({'/predictions': ['/motion_predictor', '/motion_predictor']}, STALE_GRACE_S - 1.0) == []
+    assert watch.check({'/predictions': ['/motion_predictor']}, STALE_GRACE_S) == []  # the old entry expired
+    for now in (100.0, 100.0 + STALE_GRACE_S / 2):
+        assert watch.check({'/clock': [SIM, SIM]}, now) == []  # two graphs' simulators: the same name ...
+    [late] = watch.check({'/clock': [SIM, SIM]}, 100.0 + STALE_GRACE_S)  # ... named once it lasts
+    assert late.startswith('2 publishers on /clock')
 
 
 def test_the_backend_names_a_second_publisher_that_joins_on_its_input(ros_env, ros_context, spin_until) -> None:

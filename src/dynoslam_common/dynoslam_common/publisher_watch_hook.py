@@ -21,7 +21,11 @@ def watch_publishers(node: Node, topics: Sequence[str], period_s: float = CHECK_
     watch = PublisherWatch(node.context.get_domain_id())
 
     def check() -> None:
-        for text in watch.check({topic: node.count_publishers(topic) for topic in watched}, time.monotonic()):
+        publishers = {
+            topic: [f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in node.get_publishers_info_by_topic(topic)]
+            for topic in watched
+        }
+        for text in watch.check(publishers, time.monotonic()):
             node.get_logger().warning(text)
 
     return node.create_timer(period_s, check, clock=Clock(clock_type=ClockType.STEADY_TIME))

@@ -49,6 +49,7 @@ PACKAGE_COMMANDS: dict[str, str] = {
     'bench predictor': 'bench_predictor',
     'graph-eval': 'graph_eval',
     'plot': 'plot',
+    'soak': 'soak',
 }
 PACKAGE_COMMAND_HELP = {
     'generate': 'generate the simulated pedestrian dataset (Parquet)',
@@ -58,6 +59,7 @@ PACKAGE_COMMAND_HELP = {
     'bench predictor': 'forecast latency of every model (stochastic GAT: samples x pedestrians x steps)',
     'graph-eval': 'the node graph (launch --record) over seeded episodes, scored from its bags, against in-process',
     'plot': 'draw a bag: true and estimated agents, forecasts with 2-sigma ellipses, commands (PNG and animation)',
+    'soak': 'the node graph at real time for --minutes: episodes, bad input, a predictor and a recorder killed',
 }
 
 
