@@ -7,15 +7,18 @@
   <maintainer email="maintainers@dynoslam.org">DynoSLAM maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <exec_depend>nav_msgs</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>dynoslam_backend</exec_depend>
   <exec_depend>dynoslam_common</exec_depend>
   <exec_depend>dynoslam_experiments</exec_depend>
+  <exec_depend>dynoslam_msgs</exec_depend>
   <exec_depend>dynoslam_planner</exec_depend>
   <exec_depend>dynoslam_predictor</exec_depend>
   <exec_depend>dynoslam_sim</exec_depend>
   <exec_depend>python3-mcap</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-rosbags</exec_depend>
   <exec_depend>python3-torch</exec_depend>
   <exec_depend>python3-yaml</exec_depend>

@@ -64,6 +64,7 @@ WARNING = re.compile(r'\[(WARN|WARNING|ERROR)\]')
 MATCH_TOLERANCE_S = 2.0  # [s wall] between the soak's and the recorder's receive time of one ground_truth
 SIM_START_TIMEOUT_S = 15.0
 LONG_LIVED = ('dynamic_slam', 'motion_predictor', 'mpc_planner')
+MAX_STARTS = 5  # of one long-lived node: a node that keeps crashing is not restarted for ever
 
 
 @dataclass(frozen=True)
@@ -245,8 +246,12 @@ class Soak:
             child.killed_by_soak = True  # handled: not counted twice
             child.reader.join(timeout=5.0)
             self.exits.append(ProcessExit(child.name, code, killed_by_soak=False, expected_end=False))
+            if self.counts[child.base] > MAX_STARTS:
+                self.say(f'CRASH: {child.name} exited with code {code}; started {MAX_STARTS} times: not again')
+                continue
             self.say(f'CRASH: {child.name} exited with code {code} at {now - self.start_s:.1f} s; starting it again')
-            self.spawn(child.base, child.command)
+            recorder = child.base == 'recorder'  # a new bag: the crashed one's directory exists
+            self.spawn(child.base, self.recorder_command(self.counts['recorder']) if recorder else child.command)
 
     def faults(self, now: float, monitor_time_ns: int) -> None:
         elapsed, total = now - self.start_s, self.config.minutes * 60.0
