@@ -123,6 +123,26 @@ def test_every_bad_message_is_as_hostile_as_it_says() -> None:
     assert math.isnan(messages[BadMessage.NAN_ODOMETRY].twist.twist.linear.x)
 
 
+def test_spinning_a_node_until_it_finishes_keeps_one_callback_on_its_future(ros_context) -> None:
+    """rclpy's spin_until_future_complete left one callback per executed callback on the future (a leak the
+    soak found in every node); the project's spin must not."""
+    from rclpy.node import Node
+    from rclpy.task import Future
+
+    from dynoslam_common.node_runner import spin_until_done
+
+    node, finished, ticks = Node('ticker', context=ros_context), Future(), []
+
+    def tick() -> None:
+        ticks.append(len(finished._callbacks))
+        if len(ticks) == 300:
+            finished.set_result(0)
+
+    node.create_timer(0.001, tick)
+    spin_until_done(node, finished)
+    assert len(ticks) == 300 and max(ticks) == 1
+
+
 def test_a_short_real_soak_has_no_crash_and_the_killed_recorders_bag_holds_what_came_before(ros_env, tmp_path) -> None:
     """About 50 s (the graph's start-up, 30 s of soak, the stop): the one test that runs the soak for real,
     with both kills scaled into it and a CVM predictor (its restart is the torch-free one)."""

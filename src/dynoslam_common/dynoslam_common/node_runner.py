@@ -9,7 +9,7 @@ from typing import Any, Callable, Iterable, Sequence
 import rclpy
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.task import Future
@@ -41,6 +41,25 @@ def unacknowledged(publishers: Iterable[Publisher], timeout_s: float) -> list[st
     return missing
 
 
+def spin_until_done(node: Node, finished: Future) -> None:
+    """Spin ``node`` until ``finished`` is done or the context shuts down, in constant memory.
+
+    rclpy's ``spin_until_future_complete`` (without a timeout) adds a wake-up callback to the future at every
+    callback it executes and never removes them: 2001 callbacks on the future after 2000 timer ticks
+    (measured), so every node's memory grew with the messages it handled (the soak: the planner +10 MiB and
+    the recorder +13 MiB in 14 minutes). Here the wake-up is added once; ``spin_once`` raises
+    ``ExternalShutdownException`` when a signal shuts the context down, as before.
+    """
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    finished.add_done_callback(lambda _: executor.wake())
+    try:
+        while node.context.ok() and not finished.done():
+            executor.spin_once()
+    finally:
+        executor.remove_node(node)
+
+
 def run_node(make_node: Callable[[], Node], args: Sequence[str] | None = None) -> int:
     """Init rclpy (discovery: :func:`apply_discovery`), spin the node until it finishes or a signal arrives, clean up.
 
@@ -60,7 +79,7 @@ def run_node(make_node: Callable[[], Node], args: Sequence[str] | None = None) -
         node = make_node()
         if isinstance(node, EpisodeNode):
             finished = node.finished
-        rclpy.spin_until_future_complete(node, finished)
+        spin_until_done(node, finished)
     except (KeyboardInterrupt, ExternalShutdownException):  # KeyboardInterrupt: before rclpy.init
         pass
     except RCLError:
