@@ -8,8 +8,16 @@ from collections.abc import Sequence
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.timer import Timer
+from rclpy.topic_endpoint_info import TopicEndpointInfo
 
 from dynoslam_common.second_publisher import CHECK_PERIOD_S, PublisherWatch
+
+
+def _name(info: TopicEndpointInfo) -> str:
+    """The publisher's node, or 'a node not yet named' (discovery can list a writer before its node's name)."""
+    if 'UNKNOWN' in info.node_name:
+        return 'a node not yet named'
+    return f'{info.node_namespace.rstrip("/")}/{info.node_name}'
 
 
 def watch_publishers(node: Node, topics: Sequence[str], period_s: float = CHECK_PERIOD_S) -> Timer:
@@ -21,10 +29,7 @@ def watch_publishers(node: Node, topics: Sequence[str], period_s: float = CHECK_
     watch = PublisherWatch(node.context.get_domain_id())
 
     def check() -> None:
-        publishers = {
-            topic: [f'{i.node_namespace.rstrip("/")}/{i.node_name}' for i in node.get_publishers_info_by_topic(topic)]
-            for topic in watched
-        }
+        publishers = {topic: [_name(i) for i in node.get_publishers_info_by_topic(topic)] for topic in watched}
         for text in watch.check(publishers, time.monotonic()):
             node.get_logger().warning(text)
 
