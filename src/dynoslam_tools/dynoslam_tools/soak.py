@@ -164,7 +164,7 @@ class RecorderKill:
     was_unclosed: bool  # the MCAP had no footer (killed, as expected)
     expected: int  # ground_truth messages the soak received before kill - READABLE_BEFORE_KILL_S (recorder up)
     missing: int  # of them not in the repaired bag
-    last_message_before_kill_s: float  # [s wall] kill time minus the bag's last log time
+    last_message_before_kill_s: float  # [s wall] kill time minus the bag's last log time (long between episodes)
     error: str = ''  # why the bag could not be read or repaired, if so
 
 
