@@ -145,8 +145,7 @@ def test_spinning_a_node_until_it_finishes_keeps_one_callback_on_its_future(ros_
 
 def test_a_short_real_soak_has_no_crash_and_the_killed_recorders_bag_holds_what_came_before(ros_env, tmp_path) -> None:
     """About a minute (80 s at load 15 on 2 cores: start-up, 30 s of soak, the stop, the bag repair): the one
-    test that runs the soak for real,
-    with both kills scaled into it and a CVM predictor (its restart is the torch-free one)."""
+    test that runs the soak for real, with both kills scaled into it and a CVM predictor (the torch-free restart)."""
     soak = CliProcess(['soak', '--minutes', '0.5', '--model', 'cvm', '--warm-up', '5', '--sample-period', '2',
                        '--predictor-kill-at', '0.2', '--recorder-kill-at', '0.6', '--out', str(tmp_path / 'soak'),
                        '--write', str(tmp_path / 'soak.md'), '--json'], ros_env)
