@@ -12,9 +12,10 @@ from pathlib import Path
 from dynoslam_common.parallel import imap_episodes
 
 BUSY_POOL = '''
-import sys, time
+import signal, sys, time
 from pathlib import Path
 from dynoslam_common.parallel import imap_episodes
+signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal, whatever this test's process ignores
 
 def work(seed):
     Path(sys.argv[1], f'started_{seed}').touch()
