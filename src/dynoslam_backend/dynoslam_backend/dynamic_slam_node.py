@@ -47,6 +47,7 @@ from dynoslam_common.node_runner import run_node
 from dynoslam_common.outbox import Outbox
 from dynoslam_common.parameters import check_choice, declare_defaults
 from dynoslam_common.prediction_messages import prediction_markers, predictions_message
+from dynoslam_common.publisher_watch_hook import watch_publishers
 from dynoslam_common.qos import STEP_QOS, AnyPublisherSubscription, reliable
 from dynoslam_common.readiness_hook import announce_when_matched
 from dynoslam_common.ros_time import from_stamp
@@ -171,11 +172,24 @@ class DynamicSlamNode(Node):
             )
         ]
         self.create_timer(CHECK_PERIOD_S, self.on_check, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.add_post_set_parameters_callback(self.on_parameters)  # initial_pose of the next timeline
+        watch_publishers(self, [subscription.topic_name for subscription in inputs])  # a second simulator?
         announce_when_matched(self, inputs, f'motion prior {p["motion_prior"]}')  # the launcher's start signal
         self.get_logger().info(
             f'initial pose {self.initial_pose}, motion prior {p["motion_prior"]}, window {p["window_steps"]} steps, '
             f'association: {self.association.value}'
         )
+
+    def on_parameters(self, parameters: list[Any]) -> None:
+        """A new ``initial_pose`` (set while running: the soak's next episode) starts the next timeline (reset)."""
+        for parameter in parameters:
+            if parameter.name == 'initial_pose':
+                pose = tuple(float(v) for v in parameter.value)
+                if len(pose) != 3 or not np.isfinite(pose).all():
+                    self.get_logger().warning(f'ignoring initial_pose {pose}: it must be [x, y, theta], finite')
+                    continue
+                self.initial_pose = pose
+                self.get_logger().info(f'initial pose of the next timeline: {pose}')
 
     def warn(self, text: str, cause: object = None) -> None:
         """A warning throttled per cause (by default the text with its numbers masked), counting the hidden."""

@@ -52,6 +52,7 @@ PACKAGE_COMMANDS: dict[str, str] = {
     'graph-eval': 'graph_eval',
     'plot': 'plot',
     'calibrate': 'calibrate',
+    'soak': 'soak',
 }
 PACKAGE_COMMAND_HELP = {
     'generate': 'generate the simulated pedestrian dataset (Parquet)',
@@ -63,6 +64,7 @@ PACKAGE_COMMAND_HELP = {
     'graph-eval': 'the node graph (launch --record) over seeded episodes, scored from its bags, against in-process',
     'plot': 'draw a bag: true and estimated agents, forecasts with 2-sigma ellipses, commands (PNG and animation)',
     'calibrate': "fit the stochastic predictor's covariance calibration (model card) and score it on held-out data",
+    'soak': 'the node graph at real time for --minutes: episodes, bad input, a predictor and a recorder killed',
 }
 
 
