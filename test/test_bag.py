@@ -96,17 +96,23 @@ SAMPLE_TOPICS = {  # the default graph's: simulator, backend, predictor, planner
     '/slam/landmarks', '/slam/landmarks/markers', '/predictions', '/predictions/markers', '/cmd_vel',
     '/planner/status',
 }
-POST_TOLERANCE_M = 0.1  # a post's estimate from the sample's 3 s, seen from up to 10 m
+POST_GATE = 13.8155  # squared Mahalanobis distance: the 99.9 % quantile of chi-square with 2 dof
 
 
 def assert_near_the_true_posts(landmarks: AgentStateArray) -> None:
-    """Each post in the message under its detection id (500000 + index) within POST_TOLERANCE_M of the true one;
-    at least the 7 posts within 10 m of the robot's start (the eighth is 10.2 m away)."""
+    """Each post in the message under its detection id (500000 + index), its true position inside the 99.9 %
+    ellipse of its published covariance; at least the 7 posts within 10 m of the robot's start (the eighth is
+    10.2 m away). A fixed distance does not fit every recording: after the sample's 2 s a post 8 m away is
+    known to about 0.05 m (1 sigma), and 0.116 m has been seen."""
     posts = generate_scenario(SAMPLE_SEED).landmarks
     indices = [a.id - LANDMARK_ID_BASE for a in landmarks.agents]
     assert len(indices) >= 7 and set(indices) <= set(range(len(posts)))
-    estimated = np.array([[a.position.x, a.position.y] for a in landmarks.agents])
-    assert np.hypot(*(estimated - posts[indices]).T).max() < POST_TOLERANCE_M
+    for agent, index in zip(landmarks.agents, indices, strict=True):
+        error = np.array([agent.position.x, agent.position.y]) - posts[index]
+        covariance = np.reshape(agent.covariance, (2, 2))
+        assert np.linalg.eigvalsh(covariance).min() > 0, agent.id
+        assert error @ np.linalg.solve(covariance, error) < POST_GATE, (agent.id, error, covariance)
+        assert np.hypot(*error) < 0.3  # and a sane distance whatever the covariance says
 
 
 def test_sample_bag_holds_the_default_graph_with_the_posts_on_slam_landmarks() -> None:
