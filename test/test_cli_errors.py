@@ -85,3 +85,12 @@ def test_the_domain_probe_time_comes_from_its_setting_and_is_checked() -> None:
     for bad in ('0', '-1', 'nan', 'inf', 'abc'):
         with pytest.raises(ValueError, match='DYNOSLAM_DOMAIN_PROBE_S'):
             probe_timeout_s({'DYNOSLAM_DOMAIN_PROBE_S': bad})
+
+
+def test_a_page_names_its_command_without_the_machine_s_output_directory() -> None:
+    from dynoslam_tools.arguments import page_command
+
+    assert page_command(['soak', '--minutes', '30', '--out', '/tmp/x', '--write', 'p.md']) == (
+        'dynoslam soak --minutes 30 --write p.md'
+    )
+    assert page_command(['graph-eval', '--out=/tmp/y', '--episodes', '5']) == 'dynoslam graph-eval --episodes 5'

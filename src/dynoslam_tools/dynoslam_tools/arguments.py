@@ -88,3 +88,17 @@ def domain_id(text: str) -> int:
     if not 0 <= value <= 101:
         raise argparse.ArgumentTypeError(f'must be a ROS domain id in 0..101, got {text}')
     return value
+
+
+def page_command(argv: list[str]) -> str:
+    """The ``dynoslam`` command line for a page in the repository: ``argv`` without ``--out DIR`` (a path of the
+    machine it ran on)."""
+    kept, skip = [], False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == '--out':
+            skip = True
+        elif not arg.startswith('--out='):
+            kept.append(arg)
+    return ' '.join(['dynoslam', *kept])

@@ -42,6 +42,7 @@ from dynoslam_experiments.graph_scoring import (
 )
 from dynoslam_experiments.runs import ClosedLoopExperiment, machine, run_closed_loop
 from dynoslam_sim.scenario import generate_scenario
+from dynoslam_tools.arguments import page_command
 from dynoslam_tools.overrides import parameter_overrides
 
 CPU_SAMPLE_PERIOD_S = 0.05
@@ -237,19 +238,6 @@ def _short(value: object) -> str:
     return f'{value:.3g}' if isinstance(value, float) and math.isfinite(value) else str(value)
 
 
-def _without_out(argv: list[str]) -> list[str]:
-    """The command line without ``--out DIR`` (a path of the machine it ran on: not for a page in the repo)."""
-    kept, skip = [], False
-    for arg in argv:
-        if skip:
-            skip = False
-        elif arg == '--out':
-            skip = True
-        elif not arg.startswith('--out='):
-            kept.append(arg)
-    return kept
-
-
 def _write_page(args: argparse.Namespace, table: str, verdicts: str, rows: list[dict[str, Any]]) -> None:
     columns = [k for k in rows[0] if k != 'cpu_s']
     nodes = sorted({n for r in rows for n in r['cpu_s']})
@@ -262,7 +250,7 @@ def _write_page(args: argparse.Namespace, table: str, verdicts: str, rows: list[
         'model': args.model, 'rate': args.rate, 'seeds': f'{args.seed}..{args.seed + args.episodes - 1}',
         'association': args.association, 'overrides': ' '.join(args.param) or 'none', **machine(),
     }.items())
-    command = ' '.join(['dynoslam', *_without_out(sys.argv[1:])])
+    command = page_command(sys.argv[1:])
     args.page.parent.mkdir(parents=True, exist_ok=True)
     args.page.write_text(
         f'# Node graph against the in-process closed loop ({args.model}, {args.episodes} episodes)\n\n'

@@ -13,7 +13,7 @@ from typing import Any
 
 from dynoslam_common.readiness import DEFAULT_READY_TIMEOUT_S
 from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
-from dynoslam_tools.arguments import non_negative_float, positive_float, probability
+from dynoslam_tools.arguments import non_negative_float, page_command, positive_float, probability
 from dynoslam_tools.soak import INJECTION_PROBABILITY, WARM_UP_S, goals, render_page
 from dynoslam_tools.soak_run import SAMPLE_PERIOD_S, Soak, SoakConfig
 
@@ -47,18 +47,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--json', action='store_true', help='print one JSON object (everything) as the last line')
 
 
-def _command_line() -> str:
-    kept, skip = [], False
-    for arg in sys.argv[1:]:
-        if skip:
-            skip = False
-        elif arg == '--out':
-            skip = True
-        elif not arg.startswith('--out='):
-            kept.append(arg)
-    return ' '.join(['dynoslam', *kept])
-
-
 def run(args: argparse.Namespace) -> dict[str, Any]:
     temporary = None if args.out else tempfile.TemporaryDirectory(prefix='soak_')
     directory = args.out or Path(temporary.name)
@@ -78,7 +66,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
           flush=True)
     if args.page:
         args.page.parent.mkdir(parents=True, exist_ok=True)
-        args.page.write_text(render_page(result, checks, _command_line(), time.strftime('%Y-%m-%d %H:%M')))
+        args.page.write_text(render_page(result, checks, page_command(sys.argv[1:]), time.strftime('%Y-%m-%d %H:%M')))
         args.page.with_suffix('.json').write_text(json.dumps(result.to_json(), indent=1, default=str) + '\n')
     summary = {
         'episodes': result.episode_counts(), 'crashes': [e.process for e in result.crashes],
