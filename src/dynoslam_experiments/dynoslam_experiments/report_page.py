@@ -10,7 +10,7 @@ from __future__ import annotations
 import enum
 import json
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -133,34 +133,33 @@ def _backend_table(runs: dict[Method, MethodRun], windowed: bool) -> str:
     return _table(header, rows)
 
 
+def _method_summaries(results: ReportResults) -> Iterator[tuple[Method, str, BackendSummary]]:
+    """(method, sensing, summary) of every table method run, full sensing first, then degraded."""
+    for runs, sensing in ((results.table1, 'full'), (results.degraded, 'degraded')):
+        for method in TABLE_METHODS:
+            if runs is not None and method in runs:
+                yield method, sensing, runs[method].summary
+
+
 def _calibration_table(results: ReportResults) -> str:
     levels = [f'{k}σ ({100 * IDEAL_COVERAGE[k]:.1f} %)' for k in SIGMA_LEVELS]
     header = ['method', 'sensing', 'horizon', *levels, 'NLL']
     rows = []
-    for runs, sensing in ((results.table1, 'full'), (results.degraded, 'degraded')):
-        for method in TABLE_METHODS:
-            if runs is None or method not in runs:
+    for method, sensing, summary in _method_summaries(results):
+        for horizon in HORIZONS:
+            calibration = summary.calibration.get(horizon)
+            if calibration is None:
                 continue
-            summary = runs[method].summary
-            for horizon in HORIZONS:
-                calibration = summary.calibration.get(horizon)
-                if calibration is None:
-                    continue
-                cells = [_percent(calibration.coverage[k]) for k in SIGMA_LEVELS]
-                rows.append([method.label, sensing, horizon.label, *cells, _cell(calibration.nll, 2, interval=False)])
+            cells = [_percent(calibration.coverage[k]) for k in SIGMA_LEVELS]
+            rows.append([method.label, sensing, horizon.label, *cells, _cell(calibration.nll, 2, interval=False)])
     return _table(header, rows)
-
-
-def nees_verdict(nees: NeesSummary) -> Consistency:
-    """The pooled NEES against its bounds (computed with the summary)."""
-    return nees.verdict
 
 
 def _nees_cells(nees: NeesSummary | None, dof: int) -> list[str]:
     if nees is None or not math.isfinite(nees.pooled):
         return ['–', '–', '–']
     low, high = nees.bounds95
-    verdict = nees_verdict(nees)
+    verdict = nees.verdict
     ratio = f', {nees.pooled / dof:.1f} × dof' if verdict is not Consistency.CONSISTENT else ''
     return [f'{nees.pooled:.2f} ({nees.count} values)', f'[{low:.3f}, {high:.3f}]', f'{verdict}{ratio}']
 
@@ -170,13 +169,9 @@ def _nees_table(results: ReportResults) -> str:
     header = ['method', 'sensing', 'robot NEES, pooled (ideal 3)', 'robot 95 % bounds', 'robot verdict',
               'pedestrian NEES, pooled (ideal 2)', 'pedestrian 95 % bounds', 'pedestrian verdict']
     rows = []
-    for runs, sensing in ((results.table1, 'full'), (results.degraded, 'degraded')):
-        for method in TABLE_METHODS:
-            if runs is None or method not in runs:
-                continue
-            summary = runs[method].summary
-            rows.append([method.label, sensing, *_nees_cells(summary.robot_nees, 3),
-                         *_nees_cells(summary.pedestrian_nees, 2)])
+    for method, sensing, summary in _method_summaries(results):
+        rows.append([method.label, sensing, *_nees_cells(summary.robot_nees, 3),
+                     *_nees_cells(summary.pedestrian_nees, 2)])
     return _table(header, rows)
 
 
@@ -650,7 +645,7 @@ def discussion(results: ReportResults) -> list[str]:
             if nees is not None and math.isfinite(nees.pooled):
                 low, high = nees.bounds95
                 parts.append(f'{label} {nees.pooled:.2f} = {nees.pooled / dof:.1f} × its {dof} dof '
-                             f'({nees_verdict(nees)}, bounds [{low:.2f}, {high:.2f}])')
+                             f'({nees.verdict}, bounds [{low:.2f}, {high:.2f}])')
         if parts:
             lines.append(f'- **Filter consistency, CVM prior, {name}.** Pooled NEES {"; ".join(parts)}: see 3a for '
                          'every method and what the bounds mean.')
