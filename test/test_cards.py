@@ -25,7 +25,7 @@ from dynoslam_predictor.provenance import (
 )
 from dynoslam_predictor.training import TrainingConfig, save, train
 from dynoslam_tools import cli
-from dynoslam_tools.commands.train import parse_seed_ranges, seed_ranges
+from dynoslam_tools.arguments import parse_seed_ranges, seed_ranges
 
 SMALL = TrainingConfig(
     horizon=5, max_steps=4, eval_every=2, batch_size=4, val_windows=20, noise_steps=2, noise_samples=4,

@@ -90,15 +90,41 @@ def domain_id(text: str) -> int:
     return value
 
 
-def page_command(argv: list[str]) -> str:
-    """The ``dynoslam`` command line for a page in the repository: ``argv`` without ``--out DIR`` (a path of the
-    machine it ran on)."""
+def without_option(argv: list[str], option: str) -> list[str]:
+    """``argv`` without ``option VALUE`` / ``option=VALUE`` (a machine's path, say, that changes no result)."""
     kept, skip = [], False
     for arg in argv:
         if skip:
             skip = False
-        elif arg == '--out':
+        elif arg == option:
             skip = True
-        elif not arg.startswith('--out='):
+        elif not arg.startswith(f'{option}='):
             kept.append(arg)
-    return ' '.join(['dynoslam', *kept])
+    return kept
+
+
+def page_command(argv: list[str]) -> str:
+    """The ``dynoslam`` command line for a page in the repository: ``argv`` without ``--out DIR`` (a path of the
+    machine it ran on)."""
+    return ' '.join(['dynoslam', *without_option(argv, '--out')])
+
+
+def seed_ranges(seeds: list[int]) -> str:
+    """'0-940, 942-1000' for a sorted seed list."""
+    ranges, start = [], None
+    for previous, seed in zip([None, *seeds], [*seeds, None], strict=True):
+        if start is None:
+            start = seed
+        elif seed is None or seed != previous + 1:
+            ranges.append(f'{start}-{previous}' if previous != start else f'{start}')
+            start = seed
+    return ', '.join(ranges)
+
+
+def parse_seed_ranges(text: str) -> list[int]:
+    """Inverse of ``seed_ranges``: '0-940, 942' -> [0, ..., 940, 942]."""
+    seeds: list[int] = []
+    for part in filter(None, (piece.strip() for piece in text.split(','))):
+        first, _, last = part.partition('-')
+        seeds += range(int(first), int(last or first) + 1)
+    return seeds

@@ -17,7 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
-from dynoslam_tools.arguments import positive_int
+from dynoslam_tools.arguments import parse_seed_ranges as _seed_range
+from dynoslam_tools.arguments import positive_int, without_option
 
 HELP = "fit the stochastic predictor's covariance calibration (model card) and score it on held-out data"
 SIM_STEPS = {'1.0s': 10, '2.0s': 20}  # dt 0.1 s
@@ -66,18 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _command(args: argparse.Namespace) -> str:
     """The command line that reproduces this run (stored in the card's provenance), without ``--cache DIR``
     (where errors were kept changes nothing, and the directory is outside the repository)."""
-    words, skip = [], False
-    for word in sys.argv[1:]:
-        if skip or word == '--cache':
-            skip = not skip
-            continue
-        words.append(word if not word.startswith('--cache=') else '')
-    return 'dynoslam ' + ' '.join(shlex.quote(w) for w in words if w) if words else 'dynoslam calibrate'
-
-
-def _seed_range(text: str) -> list[int]:
-    first, _, last = text.partition('-')
-    return list(range(int(first), int(last or first) + 1))
+    words = without_option(sys.argv[1:], '--cache')
+    return 'dynoslam ' + ' '.join(shlex.quote(w) for w in words) if words else 'dynoslam calibrate'
 
 
 def _sim(args: argparse.Namespace) -> tuple[list, list[str], dict]:

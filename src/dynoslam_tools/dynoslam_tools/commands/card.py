@@ -165,7 +165,7 @@ def _simulated_metrics(card: dict, predictor, data: Path, workers: int) -> tuple
     """Validation and test metrics of a ``dynoslam train`` card on the seeds its ``data`` names; seeds read."""
     from dynoslam_experiments.dataset import load_episodes
     from dynoslam_experiments.estimated import ExtractionConfig, extract
-    from dynoslam_tools.commands.train import parse_seed_ranges
+    from dynoslam_tools.arguments import parse_seed_ranges
 
     config, recorded = card_config(card), card['data']
     estimated = recorded.get('histories', 'true') == 'estimated'

@@ -22,7 +22,14 @@ from dynoslam_predictor.provenance import (
     weights_sha256,
 )
 from dynoslam_predictor.training import MODELS, TrainingConfig, card_config, save, test_metrics, train
-from dynoslam_tools.arguments import budget_minutes, non_negative_int, positive_float, positive_int, probability
+from dynoslam_tools.arguments import (
+    budget_minutes,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    probability,
+    seed_ranges,
+)
 
 HELP = 'train the MLP or GAT predictor on a generated dataset (CPU)'
 
@@ -66,18 +73,6 @@ def generated_seeds(directory: Path, split: str, limit: int | None = None) -> li
     return [seed for seed in split_seeds(directory, split) if episode_path(directory, 'agents', seed).exists()][:limit]
 
 
-def seed_ranges(seeds: list[int]) -> str:
-    """'0-940, 942-1000' for a sorted seed list."""
-    ranges, start = [], None
-    for previous, seed in zip([None, *seeds], [*seeds, None], strict=True):
-        if start is None:
-            start = seed
-        elif seed is None or seed != previous + 1:
-            ranges.append(f'{start}-{previous}' if previous != start else f'{start}')
-            start = seed
-    return ', '.join(ranges)
-
-
 def command_line(args: argparse.Namespace) -> list[str]:
     """The ``dynoslam`` arguments of this run with every option the weights depend on (the data directory as
     ``DATA_PLACEHOLDER``; no ``--out``, ``--workers`` or progress bar: they change nothing in the weights)."""
@@ -100,15 +95,6 @@ def data_sha256(directory: Path, seeds: list[int]) -> str:
     paths = [Path(directory) / 'manifest.json']
     paths += [episode_path(directory, table, seed) for seed in seeds for table in TABLES]
     return files_sha256([path for path in paths if path.exists()], Path(directory))
-
-
-def parse_seed_ranges(text: str) -> list[int]:
-    """Inverse of ``seed_ranges``: '0-940, 942' -> [0, ..., 940, 942]."""
-    seeds: list[int] = []
-    for part in filter(None, (piece.strip() for piece in text.split(','))):
-        first, _, last = part.partition('-')
-        seeds += range(int(first), int(last or first) + 1)
-    return seeds
 
 
 def run(args: argparse.Namespace) -> dict:
