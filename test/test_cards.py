@@ -233,6 +233,8 @@ def test_ethucy_cards_have_the_same_provenance_and_reproduce(tmp_path: Path) -> 
     assert recorded['reproduce'][recorded['reproduce'].index('--minutes') + 1] == 'off'
     assert recorded['reproduce'][recorded['reproduce'].index('--max-steps') + 1] == str(recorded['steps'])
     assert DATA_PLACEHOLDER in recorded['reproduce'] and str(data) not in recorded['reproduce']
+    assert recorded['reproduce'][recorded['reproduce'].index('--rotation') + 1] == 'on'
+    assert card['training']['rotation_augmentation'] is True and card['training']['eval_every'] == 100
     page = tmp_path / 'check.md'
     assert cli.main(['card', 'check', str(path), '--data', str(data), '--write', str(page)]) == 0
     assert '| verdict | identical |' in page.read_text()

@@ -51,3 +51,39 @@ def test_training_is_seeded(scenes: list) -> None:
     second, _ = train('mlp', scenes[:1], scenes[1:], seed=5, config=config, progress=False)
     for a, b in zip(first.net.state_dict().values(), second.net.state_dict().values(), strict=True):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
+
+
+def test_the_network_turns_with_the_scene_so_rotation_augmentation_only_teaches_still_agents(scenes: list) -> None:
+    """Ego-frame features: a forecast of the turned scene is the turned forecast for every moving agent."""
+    from dynoslam_predictor.network import MotionNet, rollout
+
+    net = MotionNet(TrainingConfig().network('gat'))
+    windows = Windows(scenes, 5, 10)
+    batch = windows.batch(windows.spread(12))
+    angles = np.linspace(-3.0, 3.0, len(batch.past))
+    turned = batch.rotated(angles)
+    with torch.no_grad():
+        forecast = rollout(net, batch.state(), 10, batch.dt).numpy()
+        forecast_turned = rollout(net, turned.state(), 10, batch.dt).numpy()
+    cos, sin = np.cos(angles)[:, None, None], np.sin(angles)[:, None, None]
+    x, y = forecast[..., 0], forecast[..., 1]
+    back = np.stack([cos * x - sin * y, sin * x + cos * y], -1)
+    velocity = batch.past[:, :, -1] - batch.past[:, :, -2]
+    moving = np.isfinite(velocity).all(-1) & (np.linalg.norm(np.nan_to_num(velocity), axis=-1) > 1e-3)
+    assert moving.sum() > 10
+    np.testing.assert_allclose(forecast_turned[moving], back[moving], atol=1e-4)
+    np.testing.assert_allclose(turned.rotated(-angles).future, batch.future, atol=1e-12)
+
+
+def test_rotation_augmentation_is_seeded_and_changes_the_training(scenes: list) -> None:
+    config = TrainingConfig(
+        horizon=5, max_steps=6, eval_every=3, batch_size=4, val_windows=10, noise_steps=2, noise_samples=2,
+        calibrate=False, rotation_augmentation=True,
+    )
+    runs = [train('gat', scenes[:1], scenes[1:], seed=5, config=config, progress=False)[0] for _ in range(2)]
+    plain, _ = train('gat', scenes[:1], scenes[1:], seed=5, progress=False,
+                     config=TrainingConfig(**{**config.__dict__, 'rotation_augmentation': False}))
+    first, second = (list(run.net.state_dict().values()) for run in runs)
+    for a, b in zip(first, second, strict=True):
+        np.testing.assert_array_equal(a.numpy(), b.numpy())
+    assert any(not torch.equal(a, b) for a, b in zip(first, plain.net.state_dict().values(), strict=True))

@@ -326,6 +326,8 @@ class FoldTraining:
     minutes: float | None = 4.0  # wall-clock budget of the mean; None: none (the step count alone bounds it)
     max_steps: int | None = None  # None: ``TrainingConfig``'s
     noise_steps: int = 200
+    rotation_augmentation: bool = True  # every window turned by a random angle (``TrainingConfig``)
+    eval_every: int | None = None  # optimiser steps between validations; None: ``TrainingConfig``'s
     save_to: Path | None = None  # weights root the fold directories are written under; None: not saved
     command: tuple[str, ...] | None = None  # the run's ``dynoslam`` arguments, '{fold}' standing for the fold
     data_dir: Path | None = None  # for the fingerprint of the files read (default: ``default_data_dir()``)
@@ -350,9 +352,12 @@ def train_fold(
         metric_times=(DT * PREDICTED / 2, DT * PREDICTED),
         max_minutes=training.minutes,
         noise_steps=training.noise_steps,
+        rotation_augmentation=training.rotation_augmentation,
     )
     if training.max_steps is not None:
         config = replace(config, max_steps=training.max_steps)
+    if training.eval_every is not None:
+        config = replace(config, eval_every=training.eval_every)
     budget = 'no time budget' if training.minutes is None else f'at most {training.minutes} min'
     print(f'[ethucy] fold {fold}: training {model} on {len(train)} scenes, {budget}', file=sys.stderr)
     stem = ModelName.parse(model).network

@@ -37,6 +37,21 @@ class Batch:
         known = torch.isfinite(future).all(dim=-1) & present[:, :, None]
         return torch.nan_to_num(future), known
 
+    def rotated(self, angles: np.ndarray) -> Batch:
+        """Every window turned about the origin by its angle (B,) [rad]: past, future and robot alike.
+
+        Training augmentation. The ego-frame features make the network equivariant to a rotation of the whole
+        scene for every agent that moves (test_training.py checks it), so the turn teaches only the agents whose
+        last velocity is zero, whose frame is the world's.
+        """
+        cos, sin = np.cos(angles), np.sin(angles)
+        rotation = np.stack([np.stack([cos, -sin], -1), np.stack([sin, cos], -1)], -2)  # (B, 2, 2)
+
+        def turn(points: np.ndarray) -> np.ndarray:
+            return np.einsum('bij,b...j->b...i', rotation, points)
+
+        return Batch(turn(self.past), turn(self.future), turn(self.robot_past), self.dt)
+
 
 class WindowSource:
     """Training/evaluation windows: past (A, H + 1, 2), future (A, T, 2) and robot (2, 2) per row, in batches."""

@@ -51,7 +51,7 @@ COVARIANCE_JITTER = 1e-4  # [m^2] added to sample covariances in the NLL
 TrainingData = Sequence[Trajectories] | WindowSource  # true tracks, or ready windows (estimated histories)
 # Named random streams of a training run (seeded by [seed, stream]): the initial weights, the windows of the mean's
 # and of the noise head's batches, the Monte-Carlo noise of the NLL. The evaluation draws from its own ``seed``.
-STREAM_INIT, STREAM_MEAN_WINDOWS, STREAM_NOISE_WINDOWS, STREAM_NLL_NOISE = range(4)
+STREAM_INIT, STREAM_MEAN_WINDOWS, STREAM_NOISE_WINDOWS, STREAM_NLL_NOISE, STREAM_ROTATION = range(5)
 
 
 @dataclass(frozen=True)
@@ -81,6 +81,7 @@ class TrainingConfig:
     calibration_levels: tuple[str, ...] = ('2sigma',)  # coverage levels the noise scale is fitted to
     num_samples: int = 20  # Monte-Carlo samples of the stochastic forecast (its default, and the calibration's)
     metric_times: tuple[float, ...] = (1.0, 2.0)  # [s]
+    rotation_augmentation: bool = False  # turn each training window by a uniform random angle (own stream)
 
     def network(self, model: str) -> NetConfig:
         """The architecture of ``model`` ('mlp' or 'gat')."""
@@ -135,6 +136,7 @@ class Trainer:
         self.mean_windows = np.random.default_rng([seed, STREAM_MEAN_WINDOWS])
         self.noise_windows = np.random.default_rng([seed, STREAM_NOISE_WINDOWS])
         self.generator = torch.Generator().manual_seed(stream_seed(seed, STREAM_NLL_NOISE))
+        self.rotations = np.random.default_rng([seed, STREAM_ROTATION])
         with torch.random.fork_rng():  # the initial weights from their own stream, the global one untouched
             torch.manual_seed(stream_seed(seed, STREAM_INIT))
             self.net = MotionNet(config.network(model))
@@ -145,8 +147,12 @@ class Trainer:
         self.val_rows = self.val.spread(config.val_windows)
         self.progress = progress
 
-    def _random_batch(self) -> Batch:
-        return self.train.batch(self.mean_windows.integers(len(self.train), size=self.config.batch_size))
+    def _random_batch(self, windows: np.random.Generator, size: int) -> Batch:
+        """``size`` random training windows; turned by random angles with ``rotation_augmentation``."""
+        batch = self.train.batch(windows.integers(len(self.train), size=size))
+        if not self.config.rotation_augmentation:
+            return batch
+        return batch.rotated(self.rotations.uniform(-np.pi, np.pi, size))
 
     def _validate(self) -> float:
         return evaluate(self.net, self.val, self.val_rows, self.config.metric_times)['ade']
@@ -164,7 +170,7 @@ class Trainer:
         stopped_by = 'max_steps'
         bar = tqdm(total=config.max_steps, desc=f'train {self.model}', file=sys.stderr, disable=not self.progress)
         for step in range(1, config.max_steps + 1):
-            loss = rollout_loss(self.net, self._random_batch())
+            loss = rollout_loss(self.net, self._random_batch(self.mean_windows, config.batch_size))
             optimiser.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
@@ -210,7 +216,7 @@ class Trainer:
         optimiser = torch.optim.Adam(out.parameters(), lr=3e-3)
         losses = []
         for _ in tqdm(range(config.noise_steps), desc='noise', file=sys.stderr, disable=not self.progress):
-            batch = self.train.batch(self.noise_windows.integers(len(self.train), size=max(1, config.batch_size // 4)))
+            batch = self._random_batch(self.noise_windows, max(1, config.batch_size // 4))
             loss = gaussian_nll(self.net, batch, config.noise_samples, self.generator)
             optimiser.zero_grad()
             loss.backward()

@@ -48,6 +48,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--noise-steps', type=non_negative_int, default=200, help='noise-head steps per fold with --train'
     )
+    parser.add_argument(
+        '--rotation', choices=('on', 'off'), default='on',
+        help='with --train: turn every training window by a random angle (augmentation)',
+    )
+    parser.add_argument(
+        '--eval-every', type=positive_int, default=100,
+        help='with --train: optimiser steps between validations (early stopping after 6 without improvement)',
+    )
     parser.add_argument('--save', action='store_true', help='with --train: write the weights as the shipped ones')
     parser.add_argument(
         '--out', type=Path, default=WEIGHTS_DIR, help='with --save: weights root of the ethucy_<fold> directories'
@@ -68,6 +76,7 @@ def fold_command(args: argparse.Namespace) -> tuple[str, ...]:
     minutes = 'off' if args.minutes is None else repr(args.minutes)
     argv = ['ethucy', '--model', args.model, '--train', '--save', '--train-only', '--folds', '{fold}']
     argv += ['--seed', str(args.seed), '--minutes', minutes, '--noise-steps', str(args.noise_steps)]
+    argv += ['--rotation', args.rotation, '--eval-every', str(args.eval_every)]
     if args.max_steps is not None:
         argv += ['--max-steps', str(args.max_steps)]
     return (*argv, '--data', DATA_PLACEHOLDER)
@@ -83,6 +92,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         minutes=args.minutes,
         max_steps=args.max_steps,
         noise_steps=args.noise_steps,
+        rotation_augmentation=args.rotation == 'on',
+        eval_every=args.eval_every,
         save_to=args.out if args.save else None,
         command=fold_command(args),
         data_dir=data_dir,
@@ -90,7 +101,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     factory = predictor_factory(args.model, args.train, args.seed, training)
     settings = {'model': args.model, 'train': args.train, 'seed': args.seed}
     if args.train:
-        settings |= {'minutes': args.minutes, 'max_steps': args.max_steps, 'noise_steps': args.noise_steps}
+        settings |= {
+            'minutes': args.minutes, 'max_steps': args.max_steps, 'noise_steps': args.noise_steps,
+            'rotation': args.rotation, 'eval_every': args.eval_every,
+        }
     if args.train and args.train_only:
         for name in args.folds:
             fold = FOLDS[name]
