@@ -101,3 +101,16 @@ def test_figures_and_readme_block(report: tuple[Path, ReportResults]) -> None:
     assert 'old numbers' not in readme and readme.endswith('more text\n')
     block = readme.split(README_BEGIN)[1].split(README_END)[0]
     assert 'Windowed robot RMSE' in block and 'Closed loop' not in block  # its headline is the goal crowd's
+
+
+def test_every_page_names_the_shipped_weights_it_used() -> None:
+    """A page written before a retraining and one after differ in this line (digest and card commit)."""
+    import hashlib
+
+    from dynoslam_experiments.runs import machine
+    from dynoslam_predictor.models import WEIGHTS_DIR
+
+    weights = machine()['weights']
+    digest = hashlib.sha256((WEIGHTS_DIR / 'gat.pt').read_bytes()).hexdigest()[:12]
+    commit = json.loads((WEIGHTS_DIR / 'gat.json').read_text())['commit'][:7]
+    assert f'gat.pt {digest} (card commit {commit})' in weights and 'mlp.pt ' in weights

@@ -55,9 +55,34 @@ class Machine:
         return cls(platform.machine(), cpu, os.cpu_count() or 1, platform.python_version())
 
 
+def shipped_weights() -> str:
+    """Which shipped simulated weights a figure used: each ``<model>.pt``'s SHA-256 prefix and its card's commit.
+
+    Pages written before and after a retraining look alike; this line tells them apart (found without importing
+    torch: the command line reads it for every page).
+    """
+    import hashlib
+    import importlib.util
+    import json
+
+    spec = importlib.util.find_spec('dynoslam_predictor')
+    if spec is None or not spec.submodule_search_locations:
+        return 'unknown'
+    directory = Path(next(iter(spec.submodule_search_locations))) / 'weights'
+    parts = []
+    for model in sorted(LEARNED_MODELS):
+        weights, card = directory / f'{model}.pt', directory / f'{model}.json'
+        if not weights.is_file():
+            continue
+        commit = json.loads(card.read_text()).get('commit', '?') if card.is_file() else '?'
+        digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:12]
+        parts.append(f'{model}.pt {digest} (card commit {str(commit)[:7]})')
+    return ', '.join(parts) or 'none'
+
+
 def machine() -> dict[str, Any]:
-    """``Machine.here()`` as a dict, for the command line's JSON reports."""
-    return asdict(Machine.here())
+    """``Machine.here()`` as a dict, and the shipped weights (``shipped_weights``), for the JSON reports and pages."""
+    return asdict(Machine.here()) | {'weights': shipped_weights()}
 
 
 def map_with_progress[T](
