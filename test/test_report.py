@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -101,6 +102,26 @@ def test_figures_and_readme_block(report: tuple[Path, ReportResults]) -> None:
     assert 'old numbers' not in readme and readme.endswith('more text\n')
     block = readme.split(README_BEGIN)[1].split(README_END)[0]
     assert 'Windowed robot RMSE' in block and 'Closed loop' not in block  # its headline is the goal crowd's
+
+
+def test_reuse_reruns_one_section_and_keeps_the_others(report: tuple[Path, ReportResults], tmp_path: Path) -> None:
+    """``--reuse``: the cost section run alone; Table I, the closed loop and the figures come from results.json."""
+    root, _ = report
+    previous = load_results(root / 'docs' / 'results.json')
+    written = {section: '2026-01-01 00:00 UTC' for section in previous.written}
+    previous = replace(previous, written=written)
+    settings = replace(previous.settings, out=tmp_path, readme=None, sections=(Section.COST,))
+    again = run_report(settings, previous)
+    assert again.table1 == previous.table1 and again.closed_loop == previous.closed_loop
+    assert again.figures == previous.figures and len(again.figures) >= 2 and again.cost is not None
+    assert set(again.written) == {Section.TABLE1, Section.CLOSED_LOOP, Section.FIGURES, Section.COST}
+    assert again.written[Section.TABLE1] == '2026-01-01 00:00 UTC' != again.written[Section.COST]
+    page = (tmp_path / 'RESULTS.md').read_text()
+    assert 'Sections were run at different times' in page and 'table1 2026-01-01 00:00 UTC' in page
+    assert '## 6. Cost' in page and '## 4. Closed loop on held-out seeds' in page
+    assert 'figures/closed_loop.png' in page
+    assert again.wall_time_s['total'] == pytest.approx(sum(v for k, v in again.wall_time_s.items() if k != 'total'))
+    assert load_results(tmp_path / 'results.json').written == again.written
 
 
 def test_every_page_names_the_shipped_weights_it_used() -> None:

@@ -13,6 +13,7 @@ import argparse
 import json
 import re
 import time
+from dataclasses import replace
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -32,6 +33,7 @@ from dynoslam_experiments.report_runs import (
     closed_loop_runs,
     cost_runs,
     ethucy_runs,
+    load_results,
     make_figures,
     save_results,
     timed,
@@ -42,10 +44,16 @@ from dynoslam_experiments.runs import Machine
 README_BEGIN, README_END = '<!-- results:begin -->', '<!-- results:end -->'
 
 
-def run_report(settings: ReportSettings) -> ReportResults:
-    """Run the chosen sections, write results.json, RESULTS.md, the figures and README's block."""
+def run_report(settings: ReportSettings, reuse: ReportResults | None = None) -> ReportResults:
+    """Run the chosen sections, write results.json, RESULTS.md, the figures and README's block.
+
+    With ``reuse`` (an earlier results.json) the sections not chosen are taken from it, with the time each was
+    run, so one section (say ETH/UCY after retraining its folds) is re-run without hours of the others; the page
+    says which sections ran when.
+    """
     times: dict[str, float] = {}
     started = time.monotonic()
+    now = datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC')
     sections = settings.sections
     table1 = backend_runs(settings, False, times) if Section.TABLE1 in sections else None
     degraded = backend_runs(settings, True, times) if Section.DEGRADED in sections else None
@@ -55,6 +63,17 @@ def run_report(settings: ReportSettings) -> ReportResults:
     if Section.FIGURES in sections:
         figures = timed('figures', times, lambda: make_figures(settings, table1, degraded))
     ethucy = ethucy_runs(times) if Section.ETHUCY in sections else None
+    written = {section: now for section in sections}
+    if reuse is not None:
+        kept = [section for section in SECTIONS if section not in sections]
+        table1 = reuse.table1 if Section.TABLE1 in kept else table1
+        degraded = reuse.degraded if Section.DEGRADED in kept else degraded
+        closed_loop = reuse.closed_loop if Section.CLOSED_LOOP in kept else closed_loop
+        cost = reuse.cost if Section.COST in kept else cost
+        figures = reuse.figures if Section.FIGURES in kept else figures
+        ethucy = reuse.ethucy if Section.ETHUCY in kept else ethucy
+        written = {**{s: t for s, t in reuse.written.items() if s in kept}, **written}
+        times = {**{k: v for k, v in reuse.wall_time_s.items() if k != 'total'}, **times}
     results = ReportResults(
         settings=settings,
         machine=Machine.here(),
@@ -65,11 +84,13 @@ def run_report(settings: ReportSettings) -> ReportResults:
         ethucy=ethucy,
         graph_eval=None if settings.graph_eval is None else json.loads(settings.graph_eval.read_text()),
         tracking=[load_tracking_run(path) for path in settings.tracking_eval] or None,
-        wall_time_s={**times, 'total': time.monotonic() - started},
+        wall_time_s={**times, 'total': sum(times.values()) if reuse is not None else time.monotonic() - started},
+        figures=list(figures),
+        written=written,
     )
     settings.out.mkdir(parents=True, exist_ok=True)
     save_results(settings.out / 'results.json', results)
-    page = render(results, figures, model_cards(), datetime.now(UTC).strftime('%Y-%m-%d %H:%M UTC'))
+    page = render(results, figures, model_cards(), now)
     (settings.out / 'RESULTS.md').write_text(page)
     if settings.readme is not None and settings.readme.is_file():
         update_readme(settings.readme, headline(results))
@@ -113,12 +134,19 @@ def add_report_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--tracking-eval', type=Path, nargs='+', default=[], metavar='FILE.json',
                         help='section 2b from `dynoslam evaluate --association none --write FILE.md` (its FILE.json), '
                         'one per sensing: tracking without ids, CLEAR-MOT and the goals')
-    parser.add_argument('--sections', nargs='+', choices=SECTIONS, default=list(SECTIONS))
+    parser.add_argument('--sections', nargs='*', choices=SECTIONS, default=list(SECTIONS),
+                        help='the sections to run (none with --reuse: only re-render, e.g. after a new --graph-eval)')
+    parser.add_argument('--reuse', type=Path, metavar='RESULTS.json',
+                        help='an earlier run\'s results.json: the sections not in --sections come from it, and so do '
+                        'its settings (episodes, crowds, seeds); the page says when each section ran')
     parser.add_argument('--json', action='store_true')
 
 
 def run_report_command(args: argparse.Namespace) -> dict[str, Any]:
     """``dynoslam report``: the results (also written to OUT/results.json); the wall time per part."""
+    reuse = None if args.reuse is None else load_results(args.reuse)
+    if reuse is None and not args.sections:
+        raise SystemExit('dynoslam report: --sections needs at least one section without --reuse')
     settings = ReportSettings(
         data=args.data,
         out=args.out,
@@ -134,6 +162,10 @@ def run_report_command(args: argparse.Namespace) -> dict[str, Any]:
         graph_eval=args.graph_eval,
         tracking_eval=tuple(args.tracking_eval),
     )
-    results = run_report(settings)
+    if reuse is not None:  # the reused sections' settings; what this run decides: sections, inputs, outputs
+        settings = replace(reuse.settings, out=settings.out, readme=settings.readme, data=settings.data,
+                           workers=settings.workers, engine=settings.engine, sections=settings.sections,
+                           graph_eval=settings.graph_eval, tracking_eval=settings.tracking_eval)
+    results = run_report(settings, reuse)
     print('\n'.join(headline(results)))
     return {'out': str(args.out / 'RESULTS.md'), 'wall_time_s': results.wall_time_s}

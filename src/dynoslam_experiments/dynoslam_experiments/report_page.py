@@ -744,6 +744,14 @@ def graph_section(result: dict[str, Any]) -> list[str]:
     ]
 
 
+def _section_times(results: ReportResults) -> list[str]:
+    """A line saying when each section ran, when they did not all run in one go (``dynoslam report --reuse``)."""
+    if len(set(results.written.values())) < 2:
+        return []
+    runs = '; '.join(f'{section.value} {stamp}' for section, stamp in sorted(results.written.items()))
+    return [f'Sections were run at different times (`--reuse`), with the same settings: {runs}.', '']
+
+
 def render(results: ReportResults, figures: Sequence[FigureFile], cards: Sequence[ModelCard], written: str) -> str:
     """The Markdown page; ``written`` is the time stamp it shows."""
     settings, host = results.settings, results.machine
@@ -761,6 +769,7 @@ def render(results: ReportResults, figures: Sequence[FigureFile], cards: Sequenc
         f'not edit by hand. Means over episodes with 95 % intervals; test split of the dataset, shipped weights. The '
         f"paper's numbers are quoted from its Table I.",
         '',
+        *_section_times(results),
     ]
     if results.table1 is not None:
         parts += [

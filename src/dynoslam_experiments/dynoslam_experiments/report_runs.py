@@ -196,6 +196,14 @@ class ClosedLoopTable:
 
 
 @dataclass(frozen=True)
+class FigureFile:
+    """A written figure: its file name in OUT/figures and its caption."""
+
+    name: str
+    caption: str
+
+
+@dataclass(frozen=True)
 class ReportResults:
     """Everything the page shows (None: the section was not run)."""
 
@@ -209,6 +217,8 @@ class ReportResults:
     graph_eval: dict[str, Any] | None = None  # ``dynoslam graph-eval``'s result (graph_scoring's row format)
     tracking: list[BackendRun] | None = None  # ``dynoslam evaluate --association none`` runs (section 2b)
     wall_time_s: dict[str, float] = field(default_factory=dict)  # per part, and 'total'
+    figures: list[FigureFile] = field(default_factory=list)  # written by the figures section (kept for --reuse)
+    written: dict[Section, str] = field(default_factory=dict)  # when each section that ran was run (UTC)
 
 
 def save_results(path: Path, results: ReportResults) -> None:
@@ -347,14 +357,6 @@ def cost_runs() -> CostResults:
 
 
 # -- figures ------------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class FigureFile:
-    """A written figure: its file name in OUT/figures and its caption."""
-
-    name: str
-    caption: str
 
 
 def make_figures(
