@@ -10,8 +10,10 @@ or two. Training keeps the torch model (gradients); tests check that both rollou
 from __future__ import annotations
 
 import numpy as np
-from torch import nn
+import torch
+from torch import Tensor, nn
 
+from dynoslam_predictor.features import Pairs, SceneState
 from dynoslam_predictor.network import MAX_LOG_NOISE, NOISE_ROWS, MotionNet
 
 Layer = tuple[np.ndarray, np.ndarray | None]  # weight (out, in), bias (out,) or None
@@ -157,3 +159,205 @@ class NumpyRollout:
         weight = np.exp(np.maximum(score - score.max(axis=0), -50.0)) * mask
         weight /= np.maximum(weight.sum(axis=0), 1e-12)
         return np.einsum('pjga,jga->pga', embedding, weight)
+
+
+class TorchRollout:
+    """Inference-only torch rollout of a ``MotionNet``: bitwise :func:`network.rollout`, in fewer operations.
+
+    Why: the default forecast (33 scene copies: the noise-free one and 32 samples, 15 pedestrians, 20 steps)
+    is bound by per-operation overhead, not arithmetic: ``network.rollout`` dispatches ~200 torch operations
+    and views per step (features, frames, cats, fresh tensors), of which only a handful touch the (P, J, G, A)
+    pair tensor. Here a step is ~50 operations and ~12 views on buffers and views made once per forecast:
+
+    * the trajectory is one buffer (H + T, 4, G, A) of positions and velocities: the history window is a view
+      (no per-step ``cat``) and each step writes its row in place;
+    * cos and sin go once per step into [cos, -sin, sin, cos]: one ``mul, mul, add`` turns a whole stack of
+      x and y components into the ego frame (the own history; the relative pairs) and one back to the world;
+    * the pair features' constant rows (robot flag, 1) are written once; the attention works in place.
+
+    Only exact float operations are regrouped (products, a negation, sums of two terms); every transcendental
+    (atan2, cos, sin, exp), matrix product and reduction runs on the same shapes and memory layouts as in
+    ``network.rollout``, so the positions are bitwise the same (test_inference.py checks it on the shipped
+    weights). Measured (15 pedestrians, 33 copies, 20 steps, one thread): see ``models.LearnedPredictor``.
+    """
+
+    def __init__(self, net: MotionNet) -> None:
+        self.config = net.config
+
+        def layers(sequence: nn.Sequential) -> list[tuple[Tensor, Tensor]]:
+            return [(m.weight.detach(), m.bias.detach()[:, None]) for m in sequence if isinstance(m, nn.Linear)]
+
+        self.encoder = layers(net.history_encoder)
+        self.head = [*layers(net.head), (net.out.weight.detach(), net.out.bias.detach()[:, None])]
+        if net.config.attention:
+            self.neighbour = net.neighbour_encoder.weight.detach()
+            self.query = (net.query.weight.detach(), net.query.bias.detach()[:, None])
+            self.score = net.score.weight.detach()
+
+    def __call__(
+        self, state: SceneState, horizon: int, dt: float, noise: Tensor | None = None, noise_scale: float = 1.0
+    ) -> Tensor:
+        """As ``network.rollout(net, state, horizon, dt, noise, noise_scale)``: positions (G, A, T, 2)."""
+        history = state.velocities.shape[0]
+        groups, agents = state.present.shape
+        cells = groups * agents
+        if noise is not None:
+            noise = (noise * (noise_scale * state.present[..., None])).permute(0, 3, 1, 2).contiguous()
+        track = torch.empty(history + horizon, 4, groups, agents)  # x, y, vx, vy; row history - 1 is now
+        track[:history, 2:] = state.velocities
+        track[history - 1, :2] = state.positions
+        track_position, track_velocity = track[:, :2], track[:, 2:]
+        track_x, track_y = track[:, 2], track[:, 3]
+        valid = torch.ones(history + horizon, groups, agents)
+        valid[:history] = state.valid
+        frames = torch.empty(4, groups, agents)  # cos, -sin, sin, cos of every agent's heading
+        cos, minus_sin, sin, cos_again = frames
+        ego_frame = self.config.features.ego_frame
+        if not ego_frame:  # world orientation: cos 1, sin 0 (and -sin -0, as -(0 x) is)
+            frames.copy_(torch.tensor([1.0, -0.0, 0.0, 1.0])[:, None, None])
+        angle = torch.empty(groups, agents)
+        own = torch.empty(3 * history, groups, agents)  # the encoder's input: ego x, y of the history, valid
+        own_xy, own_valid, own_flat = own[: 2 * history].view(2, history, groups, agents), own[2 * history :], own.view(
+            3 * history, cells
+        )
+        rotated = torch.empty(2, 2, history, groups, agents)
+        to_ego = (frames[0:2, None], frames[2:4, None], rotated[0], rotated[1])  # [cos, -sin], [sin, cos]
+        widths = [w.shape[0] for w, _ in self.encoder]
+        pair_width = self.neighbour.shape[0] if self.config.attention else 0
+        encoding = torch.empty(widths[-1] + pair_width, cells)
+        encoder = [(w, b, t) for (w, b), t in zip(self.encoder, [*(torch.empty(n, cells) for n in widths[:-1]),
+                                                                    encoding[: widths[-1]]], strict=True)]
+        head = [(w, b, torch.empty(w.shape[0], cells)) for w, b in self.head]
+        out = head[-1][2].view(-1, groups, agents)
+        change, noise_log_std = out[:2], out[NOISE_ROWS]
+        noisy = torch.empty(2, groups, agents)
+        world = torch.empty(2, 2, groups, agents)
+        to_world = (frames[0::2], frames[1::2], world[0], world[1])  # [cos, sin], [-sin, cos]
+        robot = torch.cat([state.robot_position, state.robot_velocity])  # (4, G)
+        robot_position, robot_velocity = robot[:2], robot[2:]
+        attention = _Attention(self, state, track, robot, frames, encoding, widths[-1]) if pair_width else None
+        for step in range(horizon):
+            now = history - 1 + step
+            last = track_velocity[now]
+            if ego_frame:
+                torch.atan2(track_y[now], track_x[now], out=angle)
+                torch.cos(angle, out=cos)
+                torch.sin(angle, out=sin)
+                torch.neg(sin, out=minus_sin)
+                cos_again.copy_(cos)
+            torch.mul(track_x[step : now + 1], to_ego[0], out=to_ego[2])  # cos vx, -sin vx
+            torch.mul(track_y[step : now + 1], to_ego[1], out=to_ego[3])  # sin vy, cos vy
+            torch.add(to_ego[2], to_ego[3], out=own_xy)  # ego x, ego y
+            if step <= history:  # afterwards the window is all valid, and so is the buffer
+                own_valid.copy_(valid[step : now + 1])
+            x = own_flat
+            for weight, bias, target in encoder:
+                x = torch.addmm(bias, weight, x, out=target).relu_()
+            if attention is not None:
+                attention(now)
+            x = encoding
+            for weight, bias, target in head[:-1]:
+                x = torch.addmm(bias, weight, x, out=target).relu_()
+            weight, bias, target = head[-1]
+            torch.addmm(bias, weight, x, out=target)
+            step_change = change
+            if noise is not None:
+                torch.clamp(noise_log_std, max=MAX_LOG_NOISE, out=noisy).exp_().mul_(noise[step])
+                step_change = noisy.add_(change)
+            torch.mul(step_change[0], to_world[0], out=to_world[2])  # cx cos, cx sin
+            torch.mul(step_change[1], to_world[1], out=to_world[3])  # -cy sin, cy cos
+            torch.add(to_world[2], to_world[3], out=to_world[2])
+            velocity = torch.add(last, to_world[2], out=track_velocity[now + 1])
+            torch.add(track_position[now], velocity, alpha=dt, out=track_position[now + 1])
+            torch.add(robot_position, robot_velocity, alpha=dt, out=robot_position)
+        return track_position[history:].permute(2, 3, 0, 1)
+
+
+class _Attention:
+    """``MotionNet.context`` for one :class:`TorchRollout` call: its buffers and views, then one call per step."""
+
+    def __init__(
+        self, engine: TorchRollout, state: SceneState, track: Tensor, robot: Tensor, frames: Tensor,
+        encoding: Tensor, hidden: int,
+    ) -> None:
+        features = engine.config.features
+        self.radius = features.radius
+        self.neighbour, self.score_weight = engine.neighbour, engine.score
+        self.query_weight, self.query_bias = engine.query
+        groups, agents = state.present.shape
+        shape = (agents + 1, groups, agents)
+        pairs = Pairs.of(state)
+        self.static_mask = pairs.mask.contiguous()
+        self.encoding, self.context = encoding[:hidden], encoding[hidden:].view(-1, groups, agents)
+        # the neighbours (agents as j, then the robot) and the agents, broadcast to (4, J, G, A)
+        self.agents_as_neighbours = track.permute(0, 1, 3, 2)[..., None]  # [now]: (4, A, G, 1)
+        self.agents_as_centres = track[:, :, None]  # [now]: (4, 1, G, A)
+        self.robot = robot[:, None, :, None]  # (4, 1, G, 1)
+        relative = torch.empty(4, *shape)  # x, y, vx, vy of every neighbour minus the agent's
+        self.relative_agents, self.relative_robot = relative[:, :agents], relative[:, agents:]
+        self.squares = torch.empty(2, *shape)
+        self.relative_xy = relative[:2]
+        self.distance = torch.empty(shape)  # squared, then the distance (relative: in the pair features)
+        self.pair = torch.empty(features.neighbour_size, *shape)  # as neighbour_features
+        self.pair[-2:] = pairs.constant
+        self.pair_flat = self.pair.view(self.pair.shape[0], -1)
+        if features.relative_neighbours:
+            rotated = torch.empty(2, 2, 2, *shape)
+            self.distance_out = self.pair[4]
+            sources = (relative[0::2], relative[1::2], frames[0:2, None, None], frames[2:4, None, None])
+            self.others = None
+            target = self.pair[:4].view(2, 2, *shape)
+        else:  # the neighbours' velocities, not relative ones
+            rotated = torch.empty(2, 2, *shape)
+            self.distance_out = self.distance
+            self.others = torch.empty(2, *shape[:2], 1)
+            self.others[:, agents:] = robot[2:, None, :, None]
+            self.others_agents = self.others[:, :agents]
+            self.velocities_as_neighbours = track[:, 2:].permute(0, 1, 3, 2)[..., None]
+            sources = (self.others[0], self.others[1], frames[0:2, None], frames[2:4, None])
+            target = self.pair[:2].view(2, *shape)
+        self.rotation = (*sources, rotated[0], rotated[1], target)
+        self.radius = torch.tensor(features.radius)  # a float32 scalar: no conversion per step
+        self.embedding = torch.empty(self.neighbour.shape[0], *shape)
+        self.embedding_flat = self.embedding.view(self.embedding.shape[0], -1)
+        self.query = torch.empty(self.neighbour.shape[0], groups, agents)
+        self.query_flat, self.query_pairs = self.query.view(self.query.shape[0], -1), self.query[:, None]
+        self.score = torch.empty(shape)
+        self.score_flat = self.score.view(1, -1)
+        self.masked = torch.tensor(-1e4)  # the score of a pair outside the mask (MotionNet.context)
+        self.zero = torch.tensor(0.0)
+        # MotionNet.context's mask and weights have the mask's memory layout ((G, J, A)), which decides the
+        # order of its sum over the neighbours and which elements exp computes in vector lanes: so exp and
+        # that sum run in this layout too, everything else in the contiguous one (mixed layouts are slow)
+        self.mask = torch.empty(shape, dtype=torch.bool)
+        self.mask_strided = torch.empty_like(pairs.mask)
+        self.weight = torch.empty(shape)
+        self.weight_strided = torch.empty_like(pairs.mask, dtype=torch.float32)
+        self.top = torch.empty(groups, agents)
+        self.total = torch.empty(groups, agents)
+
+    def __call__(self, now: int) -> None:
+        """The context of step ``now`` (a row of the track) into the encoding's last rows."""
+        centres = self.agents_as_centres[now]
+        torch.sub(self.agents_as_neighbours[now], centres, out=self.relative_agents)
+        torch.sub(self.robot, centres, out=self.relative_robot)
+        torch.mul(self.relative_xy, self.relative_xy, out=self.squares)
+        torch.add(self.squares[0], self.squares[1], out=self.distance).clamp_min_(1e-12)
+        distance = torch.sqrt(self.distance, out=self.distance_out)
+        if self.others is not None:
+            self.others_agents.copy_(self.velocities_as_neighbours[now])
+        source_x, source_y, ego_x, ego_y, rotated_x, rotated_y, target = self.rotation
+        torch.mul(source_x, ego_x, out=rotated_x)
+        torch.mul(source_y, ego_y, out=rotated_y)
+        torch.add(rotated_x, rotated_y, out=target)
+        mask = torch.lt(distance, self.radius, out=self.mask).bitwise_and_(self.static_mask)
+        torch.mm(self.neighbour, self.pair_flat, out=self.embedding_flat)
+        torch.addmm(self.query_bias, self.query_weight, self.encoding, out=self.query_flat)
+        embedding = self.embedding.add_(self.query_pairs).relu_()
+        torch.mm(self.score_weight, self.embedding_flat, out=self.score_flat)
+        score = torch.where(mask, self.score, self.masked, out=self.weight)
+        score.sub_(torch.amax(score, dim=0, out=self.top)).clamp_min_(-50.0)
+        weight = self.weight_strided.copy_(score).exp_()
+        weight = torch.where(self.mask_strided.copy_(mask), weight, self.zero, out=weight)  # * mask, as >= 0
+        weight.div_(torch.sum(weight, dim=0, out=self.total).clamp_min_(1e-12))
+        torch.sum(embedding.mul_(self.weight.copy_(weight)), dim=1, out=self.context)

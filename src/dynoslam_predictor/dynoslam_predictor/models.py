@@ -12,9 +12,9 @@ from dynoslam_common.forecasts import constant_velocity
 from dynoslam_common.models import ModelName
 from dynoslam_predictor.calibration import CovarianceCalibration, from_card
 from dynoslam_predictor.features import SceneState, state_from_positions
-from dynoslam_predictor.inference import NumpyRollout
+from dynoslam_predictor.inference import NumpyRollout, TorchRollout
 from dynoslam_predictor.interface import ForecastBatch, History, Predictor
-from dynoslam_predictor.network import MotionNet, NetConfig, noise_with_silent_first, rollout
+from dynoslam_predictor.network import MotionNet, NetConfig, noise_with_silent_first
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / 'weights'
 NUMPY_MAX_COPIES = 17
@@ -85,6 +85,7 @@ class LearnedPredictor:
             _check_dt(calibration.dt, dt, 'the covariance calibration')
         self.calibration = calibration  # applied to the Monte-Carlo covariance; None: the raw second moment
         self._engine: NumpyRollout | None = None
+        self._torch_engine: TorchRollout | None = None
 
     def predict(self, history: History, horizon: int, num_samples: int = 0, seed: int = 0) -> ForecastBatch:
         """Deterministic rollout, or ``num_samples`` (else the default) batched Monte-Carlo rollouts."""
@@ -105,7 +106,7 @@ class LearnedPredictor:
                 rollouts = self.engine(state, horizon, self.dt, noise.numpy(), self.noise_scale).astype(float)
             else:
                 state = self._state(history).repeated(count + 1)
-                rollouts = rollout(self.net, state, horizon, self.dt, noise, self.noise_scale).double().numpy()
+                rollouts = self.torch_engine(state, horizon, self.dt, noise, self.noise_scale).double().numpy()
         forecast = forecast_from_samples(rollouts[1:], rollouts[0])
         if self.calibration is None:
             return forecast
@@ -128,6 +129,13 @@ class LearnedPredictor:
         if self._engine is None:
             self._engine = NumpyRollout(self.net)
         return self._engine
+
+    @property
+    def torch_engine(self) -> TorchRollout:
+        """The torch rollout for large batches: bitwise ``network.rollout``, in fewer operations (made on first use)."""
+        if self._torch_engine is None:
+            self._torch_engine = TorchRollout(self.net)
+        return self._torch_engine
 
     def _past(self, history: History) -> tuple[np.ndarray, np.ndarray | None]:
         """Past positions (1, P, H + 1, 2) and robot positions (1, 2, 2) or None, as the state wants them."""
