@@ -9,7 +9,7 @@ import torch
 
 from dynoslam_experiments.bench_predictor import synthetic_history
 from dynoslam_predictor.features import FeatureConfig, state_from_positions
-from dynoslam_predictor.inference import NumpyRollout, TorchRollout
+from dynoslam_predictor.inference import NumpyRollout, TorchRollout, lean_rollout
 from dynoslam_predictor.models import forecast_from_samples, history_past, load_predictor
 from dynoslam_predictor.network import MotionNet, NetConfig, noise_with_silent_first, rollout
 from dynoslam_predictor.service import walking_history
@@ -53,44 +53,51 @@ def test_numpy_rollout_matches_torch_in_other_feature_configs(relative: bool, eg
 
 
 def reference_and_lean(
-    net: MotionNet, past: np.ndarray, robot: np.ndarray | None, copies: int, horizon: int, noisy: bool = True
+    net: MotionNet, past: np.ndarray, robot: np.ndarray | None, copies: int, horizon: int, noisy: bool = True,
+    scripted: bool = True,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(``network.rollout``, ``TorchRollout``) of ``copies`` copies of every scene of ``past`` (G, A, H + 1, 2)."""
+    """(``network.rollout``, ``TorchRollout``) of ``copies`` copies of every scene of ``past`` (G, A, H + 1, 2);
+    ``scripted`` False runs the rollout's Python function instead of its TorchScript."""
+    engine = TorchRollout(net)
+    assert engine.scripted  # this torch compiles it
+    if not scripted:
+        engine.function = lean_rollout
     state = state_from_positions(past, robot, 0.1).repeated(copies)
     agents = state.present.shape[1]
     noise = None
     if noisy:
         noise = noise_with_silent_first(horizon, len(past), copies, agents, torch.Generator().manual_seed(5))
     with torch.inference_mode():
-        return rollout(net, state, horizon, 0.1, noise, 0.8), TorchRollout(net)(state, horizon, 0.1, noise, 0.8)
+        return rollout(net, state, horizon, 0.1, noise, 0.8), engine(state, horizon, 0.1, noise, 0.8)
 
 
-@pytest.mark.parametrize('name', ['gat', 'mlp'])
-def test_torch_rollout_is_bitwise_the_reference_on_the_shipped_weights(name: str) -> None:
+@pytest.mark.parametrize('name, scripted', [('gat', True), ('mlp', True), ('gat', False)])
+def test_torch_rollout_is_bitwise_the_reference_on_the_shipped_weights(name: str, scripted: bool) -> None:
     net = load_predictor(name).net
     history = walking_history(15, 6, 0.1)  # on a 15 m line: pairs beyond the 5 m radius
     history.positions[:3, :3] = np.nan  # late starters
     past = history_past(history, net.config.features.history)[None]
-    reference, lean = reference_and_lean(net, past, history.robot[None, -2:], 33, 20)  # the default forecast
-    assert lean.shape == (33, 15, 20, 2)
+    reference, lean = reference_and_lean(net, past, history.robot[None, -2:], 33, 20, scripted=scripted)
+    assert lean.shape == (33, 15, 20, 2)  # the default forecast
     assert torch.equal(lean, reference)
-    reference, lean = reference_and_lean(net, past, None, 3, 7, noisy=False)  # no robot, noise-free
+    reference, lean = reference_and_lean(net, past, None, 3, 7, noisy=False, scripted=scripted)  # no robot, no noise
     assert torch.equal(lean, reference)
     scenes = np.repeat(past, 2, axis=0)
     scenes[1, 4, -2:] = np.nan  # a padding agent in the second scene only
     robots = np.stack([history.robot[-2:], np.full((2, 2), np.nan)])  # and no robot there
-    reference, lean = reference_and_lean(net, scenes, robots, 4, 10)
+    reference, lean = reference_and_lean(net, scenes, robots, 4, 10, scripted=scripted)
     assert torch.equal(lean, reference)
 
 
-@pytest.mark.parametrize('relative, ego', [(False, True), (True, False)])
-def test_torch_rollout_is_bitwise_the_reference_in_other_feature_configs(relative: bool, ego: bool) -> None:
+@pytest.mark.parametrize('relative, ego, scripted', [(False, True, True), (True, False, True), (False, True, False)])
+def test_torch_rollout_is_bitwise_the_reference_in_other_configs(relative: bool, ego: bool, scripted: bool) -> None:
     torch.manual_seed(0)
     net = MotionNet(NetConfig(features=FeatureConfig(relative_neighbours=relative, ego_frame=ego))).eval()
     for parameter in net.parameters():
         torch.nn.init.normal_(parameter, std=0.1)
     history = walking_history(9, 6, 0.1)
-    reference, lean = reference_and_lean(net, history_past(history, 5)[None], history.robot[None, -2:], 5, 12)
+    past = history_past(history, 5)[None]
+    reference, lean = reference_and_lean(net, past, history.robot[None, -2:], 5, 12, scripted=scripted)
     assert np.abs(reference.numpy()).max() < 100.0  # a tame random network
     assert torch.equal(lean, reference)
 

@@ -9,11 +9,14 @@ or two. Training keeps the torch model (gradients); tests check that both rollou
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Callable
+
 import numpy as np
 import torch
 from torch import Tensor, nn
 
-from dynoslam_predictor.features import Pairs, SceneState
+from dynoslam_predictor.features import SceneState
 from dynoslam_predictor.network import MAX_LOG_NOISE, NOISE_ROWS, MotionNet
 
 Layer = tuple[np.ndarray, np.ndarray | None]  # weight (out, in), bias (out,) or None
@@ -165,199 +168,214 @@ class TorchRollout:
     """Inference-only torch rollout of a ``MotionNet``: bitwise :func:`network.rollout`, in fewer operations.
 
     Why: the default forecast (33 scene copies: the noise-free one and 32 samples, 15 pedestrians, 20 steps)
-    is bound by per-operation overhead, not arithmetic: ``network.rollout`` dispatches ~200 torch operations
-    and views per step (features, frames, cats, fresh tensors), of which only a handful touch the (P, J, G, A)
-    pair tensor. Here a step is ~50 operations and ~12 views on buffers and views made once per forecast:
+    is bound by per-operation overhead more than by arithmetic: ``network.rollout`` dispatches ~200 torch
+    operations and views per step from Python (features, frames, cats, fresh tensors), of which a handful
+    touch the (P, J, G, A) pair tensor. :func:`lean_rollout` does a step in ~55 operations on buffers made once
+    per forecast, and runs as TorchScript, whose interpreter dispatches an operation in ~1 us instead of
+    Python's ~2.5 us (no fusion, no other arithmetic: the same ATen kernels). Measured on the 2-core machine,
+    one thread, load average ~3.2 (medians of the rollout alone): 1 pedestrian x 1 copy: ``network.rollout``
+    9.1 ms, the same steps in eager Python 4.1 ms, as TorchScript 2.1 ms; 15 pedestrians x 33 copies: 19.5,
+    10.7 and 8.1 ms.
 
-    * the trajectory is one buffer (H + T, 4, G, A) of positions and velocities: the history window is a view
-      (no per-step ``cat``) and each step writes its row in place;
-    * cos and sin go once per step into [cos, -sin, sin, cos]: one ``mul, mul, add`` turns a whole stack of
-      x and y components into the ego frame (the own history; the relative pairs) and one back to the world;
-    * the pair features' constant rows (robot flag, 1) are written once; the attention works in place.
-
-    Only exact float operations are regrouped (products, a negation, sums of two terms); every transcendental
-    (atan2, cos, sin, exp), matrix product and reduction runs on the same shapes and memory layouts as in
-    ``network.rollout``, so the positions are bitwise the same (test_inference.py checks it on the shipped
-    weights). Measured (15 pedestrians, 33 copies, 20 steps, one thread): see ``models.LearnedPredictor``.
+    If TorchScript is unavailable (it is deprecated in favour of ``torch.compile``, which would compile C++ at
+    start-up), the same function runs in Python, with the same result (``scripted`` tells which).
     """
 
     def __init__(self, net: MotionNet) -> None:
         self.config = net.config
 
-        def layers(sequence: nn.Sequential) -> list[tuple[Tensor, Tensor]]:
-            return [(m.weight.detach(), m.bias.detach()[:, None]) for m in sequence if isinstance(m, nn.Linear)]
+        def layers(modules: list[nn.Module]) -> list[tuple[Tensor, Tensor]]:
+            return [(m.weight.detach(), m.bias.detach()[:, None]) for m in modules if isinstance(m, nn.Linear)]
 
-        self.encoder = layers(net.history_encoder)
-        self.head = [*layers(net.head), (net.out.weight.detach(), net.out.bias.detach()[:, None])]
+        self.encoder = layers(list(net.history_encoder))
+        self.head = layers([*net.head, net.out])
+        self.attention: list[Tensor] = []  # neighbour encoder, query weight and bias, score weight
         if net.config.attention:
-            self.neighbour = net.neighbour_encoder.weight.detach()
-            self.query = (net.query.weight.detach(), net.query.bias.detach()[:, None])
-            self.score = net.score.weight.detach()
+            self.attention = [
+                net.neighbour_encoder.weight.detach(), *layers([net.query])[0], net.score.weight.detach()
+            ]
+        self.function, self.scripted = _lean_function()
 
     def __call__(
         self, state: SceneState, horizon: int, dt: float, noise: Tensor | None = None, noise_scale: float = 1.0
     ) -> Tensor:
         """As ``network.rollout(net, state, horizon, dt, noise, noise_scale)``: positions (G, A, T, 2)."""
-        history = state.velocities.shape[0]
-        groups, agents = state.present.shape
-        cells = groups * agents
+        features = self.config.features
+        with torch.jit.optimized_execution(False):  # the graph as written: no profiling runs, no specialising
+            return self.function(
+                self.encoder, self.head, self.attention, state.velocities, state.valid, state.positions,
+                state.present, state.robot_position, state.robot_velocity, state.robot_present, horizon, dt, noise,
+                noise_scale, features.ego_frame, features.relative_neighbours, features.radius, MAX_LOG_NOISE,
+                NOISE_ROWS.start,
+            )
+
+
+_SCRIPTED: list = []  # the TorchScript form of lean_rollout, compiled once per process
+
+
+def _lean_function() -> tuple[Callable[..., Tensor], bool]:
+    """``lean_rollout`` as TorchScript, or itself (and False) where TorchScript cannot compile it."""
+    if not _SCRIPTED:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter('ignore', FutureWarning)  # "torch.jit.script is deprecated"
+                _SCRIPTED.append((torch.jit.script(lean_rollout), True))
+        except Exception:  # any failure to compile leaves the Python function: the same arithmetic
+            _SCRIPTED.append((lean_rollout, False))
+    return _SCRIPTED[0]
+
+
+def lean_rollout(
+    encoder: list[tuple[Tensor, Tensor]], head: list[tuple[Tensor, Tensor]], attention: list[Tensor],
+    velocities: Tensor, valid_history: Tensor, positions: Tensor, present: Tensor, robot_position: Tensor,
+    robot_velocity: Tensor, robot_present: Tensor, horizon: int, dt: float, noise: Tensor | None,
+    noise_scale: float, ego_frame: bool, relative_neighbours: bool, radius: float, max_log_noise: float,
+    noise_row: int,
+) -> Tensor:
+    """``network.rollout`` of a ``SceneState``'s fields with the layers' (weight, bias[:, None]) (TorchScript).
+
+    What makes it fewer operations, all on buffers made before the first step:
+
+    * the trajectory is one buffer (H + T, 4, G, A) of positions and velocities: the history window is a view
+      (no per-step ``cat``) and each step writes its row in place;
+    * cos and sin go once per step into [cos, -sin, sin, cos]: one ``mul, mul, add`` turns a whole stack of
+      x and y components into the ego frame (the own history; the relative pairs) and one back to the world;
+    * the pair features' constant rows (robot flag, 1) are written once; masks are 0/1 floats (their kernels
+      are vectorised, ``where``'s and bool ones are not); the attention works in place.
+
+    Why bitwise the same: only exact float operations are regrouped (products, a negation, sums of two terms,
+    products with 0/1 masks); every transcendental (atan2, cos, sin, exp), matrix product and reduction runs on
+    the same shapes and memory layouts as in ``network.rollout`` (the softmax's exp and its sum over the
+    neighbours in the mask's layout, (G, J, A) in memory: it decides the order of the sum and which elements
+    exp computes in vector lanes). test_inference.py checks it on the shipped weights.
+    """
+    history = velocities.shape[0]
+    groups, agents = present.shape[0], present.shape[1]
+    cells = groups * agents
+    step_noise = torch.empty(0)
+    if noise is not None:
+        step_noise = (noise * (noise_scale * present[..., None])).permute(0, 3, 1, 2).contiguous()
+    track = torch.empty(history + horizon, 4, groups, agents)  # x, y, vx, vy; row history - 1 is now
+    track[:history, 2:] = velocities
+    track[history - 1, :2] = positions
+    track_position, track_velocity, track_x, track_y = track[:, :2], track[:, 2:], track[:, 2], track[:, 3]
+    valid = torch.ones(history + horizon, groups, agents)
+    valid[:history] = valid_history
+    frames = torch.empty(4, groups, agents)  # cos, -sin, sin, cos of every agent's heading
+    cos, minus_sin, sin, cos_again = frames[0], frames[1], frames[2], frames[3]
+    if not ego_frame:  # world orientation: cos 1, sin 0 (and -sin -0, as -(0 x) is)
+        frames.copy_(torch.tensor([1.0, -0.0, 0.0, 1.0])[:, None, None])
+    angle = torch.empty(groups, agents)
+    own = torch.empty(3 * history, groups, agents)  # the encoder's input: ego x, y of the history, validity
+    own_xy, own_valid = own[: 2 * history].view(2, history, groups, agents), own[2 * history :]
+    own_rotated = torch.empty(2, 2, history, groups, agents)
+    hidden = encoder[-1][0].shape[0]
+    width = attention[0].shape[0] if len(attention) > 0 else 0
+    encoding = torch.empty(hidden + width, cells)  # the encoder's output, then the context
+    encoder_out = [torch.empty(layer[0].shape[0], cells) for layer in encoder[:-1]] + [encoding[:hidden]]
+    head_out = [torch.empty(layer[0].shape[0], cells) for layer in head]
+    out = head_out[-1].view(-1, groups, agents)
+    change, noise_log_std = out[:2], out[noise_row : noise_row + 2]
+    noisy = torch.empty(2, groups, agents)
+    world = torch.empty(2, 2, groups, agents)
+    robot = torch.cat([robot_position, robot_velocity])  # (4, G)
+    robot_now, robot_step = robot[:2], robot[2:]
+    # the attention's buffers (J = A + 1 neighbours, the robot last)
+    neighbours = agents + 1
+    pairs = [neighbours, groups, agents]
+    seen = torch.cat([present, robot_present[:, None]], dim=1).T  # as Pairs.of: its layout is the reference's
+    not_self = ~torch.eye(agents + 1, agents, dtype=torch.bool)[:, None]
+    layout = seen[:, :, None] & present[None] & not_self
+    static_mask = layout.float().contiguous()
+    relative = torch.empty(4, neighbours, groups, agents)  # x, y, vx, vy of every neighbour minus the agent's
+    relative_agents, relative_robot = relative[:, :agents], relative[:, agents:]
+    agents_as_neighbours, agents_as_centres = track.permute(0, 1, 3, 2)[..., None], track[:, :, None]
+    robot_as_neighbour = robot[:, None, :, None]
+    squares = torch.empty(2, neighbours, groups, agents)
+    distance = torch.empty(pairs)  # squared, then (not relative) the distance
+    pair = torch.empty(7 if relative_neighbours else 4, neighbours, groups, agents)  # as neighbour_features
+    pair[-2:] = 1.0
+    pair[-2, :-1] = 0.0  # the robot flag
+    pair_flat = pair.view(pair.shape[0], -1)
+    others = torch.empty(2, agents + 1, groups, 1)  # not relative: the neighbours' own velocities
+    others[:, agents:] = robot[2:, None, :, None]
+    velocities_as_neighbours = track[:, 2:].permute(0, 1, 3, 2)[..., None]
+    if relative_neighbours:
+        pair_rotated = torch.empty(2, 2, 2, neighbours, groups, agents)
+        distance_out = pair[4]
+        source_x, source_y = relative[0::2], relative[1::2]
+        pair_ego_x, pair_ego_y = frames[0:2, None, None], frames[2:4, None, None]
+        pair_target = pair[:4].view(2, 2, neighbours, groups, agents)
+    else:
+        pair_rotated = torch.empty(2, 2, neighbours, groups, agents)
+        distance_out = distance
+        source_x, source_y = others[0], others[1]
+        pair_ego_x, pair_ego_y = frames[0:2, None], frames[2:4, None]
+        pair_target = pair[:2].view(2, neighbours, groups, agents)
+    radius_tensor = torch.tensor(radius)  # a float32 scalar: no conversion per step
+    mask = torch.empty(pairs)
+    mask_in_layout = torch.empty_like(layout, dtype=torch.float32)
+    outside = torch.empty(pairs)
+    embedding = torch.empty(width, neighbours, groups, agents)
+    embedding_flat = embedding.view(width, neighbours * cells)
+    query = torch.empty(width, groups, agents)
+    query_flat, query_pairs = query.view(width, cells), query[:, None]
+    score = torch.empty(pairs)
+    score_flat = score.view(1, -1)
+    weight = torch.empty(pairs)
+    weight_in_layout = torch.empty_like(layout, dtype=torch.float32)
+    top, total = torch.empty(groups, agents), torch.empty(groups, agents)
+    context = encoding[hidden:].view(-1, groups, agents)
+    for step in range(horizon):
+        now = history - 1 + step
+        if ego_frame:
+            torch.atan2(track_y[now], track_x[now], out=angle)
+            torch.cos(angle, out=cos)
+            torch.sin(angle, out=sin)
+            torch.neg(sin, out=minus_sin)
+            cos_again.copy_(cos)
+        torch.mul(track_x[step : now + 1], frames[0:2, None], out=own_rotated[0])  # cos vx, -sin vx
+        torch.mul(track_y[step : now + 1], frames[2:4, None], out=own_rotated[1])  # sin vy, cos vy
+        torch.add(own_rotated[0], own_rotated[1], out=own_xy)  # ego x, ego y
+        if step <= history:  # afterwards the window is all valid, and so is the buffer
+            own_valid.copy_(valid[step : now + 1])
+        x = own.view(3 * history, cells)
+        for i in range(len(encoder)):
+            x = torch.addmm(encoder[i][1], encoder[i][0], x, out=encoder_out[i]).relu_()
+        if width > 0:  # MotionNet.context
+            centres = agents_as_centres[now]
+            torch.sub(agents_as_neighbours[now], centres, out=relative_agents)
+            torch.sub(robot_as_neighbour, centres, out=relative_robot)
+            torch.mul(relative[:2], relative[:2], out=squares)
+            torch.add(squares[0], squares[1], out=distance).clamp_min_(1e-12)
+            torch.sqrt(distance, out=distance_out)
+            if not relative_neighbours:
+                others[:, :agents].copy_(velocities_as_neighbours[now])
+            torch.mul(source_x, pair_ego_x, out=pair_rotated[0])
+            torch.mul(source_y, pair_ego_y, out=pair_rotated[1])
+            torch.add(pair_rotated[0], pair_rotated[1], out=pair_target)
+            torch.lt(distance_out, radius_tensor, out=mask).mul_(static_mask)
+            torch.mm(attention[0], pair_flat, out=embedding_flat)
+            torch.addmm(attention[2], attention[1], encoding[:hidden], out=query_flat)
+            embedding.add_(query_pairs).relu_()
+            torch.mm(attention[3], embedding_flat, out=score_flat)
+            # where(mask, score, -1e4) as score * mask + (mask - 1) 1e4: exact, as the mask is 0 or 1
+            torch.addcmul(torch.sub(mask, 1.0, out=outside).mul_(1e4), score, mask, out=weight)
+            weight.sub_(torch.amax(weight, dim=[0], out=top)).clamp_min_(-50.0)
+            in_layout = weight_in_layout.copy_(weight).exp_().mul_(mask_in_layout.copy_(mask))
+            in_layout.div_(torch.sum(in_layout, dim=[0], out=total).clamp_min_(1e-12))
+            torch.sum(embedding.mul_(weight.copy_(in_layout)), dim=[1], out=context)
+        x = encoding
+        for i in range(len(head) - 1):
+            x = torch.addmm(head[i][1], head[i][0], x, out=head_out[i]).relu_()
+        torch.addmm(head[-1][1], head[-1][0], x, out=head_out[-1])
+        step_change = change
         if noise is not None:
-            noise = (noise * (noise_scale * state.present[..., None])).permute(0, 3, 1, 2).contiguous()
-        track = torch.empty(history + horizon, 4, groups, agents)  # x, y, vx, vy; row history - 1 is now
-        track[:history, 2:] = state.velocities
-        track[history - 1, :2] = state.positions
-        track_position, track_velocity = track[:, :2], track[:, 2:]
-        track_x, track_y = track[:, 2], track[:, 3]
-        valid = torch.ones(history + horizon, groups, agents)
-        valid[:history] = state.valid
-        frames = torch.empty(4, groups, agents)  # cos, -sin, sin, cos of every agent's heading
-        cos, minus_sin, sin, cos_again = frames
-        ego_frame = self.config.features.ego_frame
-        if not ego_frame:  # world orientation: cos 1, sin 0 (and -sin -0, as -(0 x) is)
-            frames.copy_(torch.tensor([1.0, -0.0, 0.0, 1.0])[:, None, None])
-        angle = torch.empty(groups, agents)
-        own = torch.empty(3 * history, groups, agents)  # the encoder's input: ego x, y of the history, valid
-        own_xy, own_valid, own_flat = own[: 2 * history].view(2, history, groups, agents), own[2 * history :], own.view(
-            3 * history, cells
-        )
-        rotated = torch.empty(2, 2, history, groups, agents)
-        to_ego = (frames[0:2, None], frames[2:4, None], rotated[0], rotated[1])  # [cos, -sin], [sin, cos]
-        widths = [w.shape[0] for w, _ in self.encoder]
-        pair_width = self.neighbour.shape[0] if self.config.attention else 0
-        encoding = torch.empty(widths[-1] + pair_width, cells)
-        encoder = [(w, b, t) for (w, b), t in zip(self.encoder, [*(torch.empty(n, cells) for n in widths[:-1]),
-                                                                    encoding[: widths[-1]]], strict=True)]
-        head = [(w, b, torch.empty(w.shape[0], cells)) for w, b in self.head]
-        out = head[-1][2].view(-1, groups, agents)
-        change, noise_log_std = out[:2], out[NOISE_ROWS]
-        noisy = torch.empty(2, groups, agents)
-        world = torch.empty(2, 2, groups, agents)
-        to_world = (frames[0::2], frames[1::2], world[0], world[1])  # [cos, sin], [-sin, cos]
-        robot = torch.cat([state.robot_position, state.robot_velocity])  # (4, G)
-        robot_position, robot_velocity = robot[:2], robot[2:]
-        attention = _Attention(self, state, track, robot, frames, encoding, widths[-1]) if pair_width else None
-        for step in range(horizon):
-            now = history - 1 + step
-            last = track_velocity[now]
-            if ego_frame:
-                torch.atan2(track_y[now], track_x[now], out=angle)
-                torch.cos(angle, out=cos)
-                torch.sin(angle, out=sin)
-                torch.neg(sin, out=minus_sin)
-                cos_again.copy_(cos)
-            torch.mul(track_x[step : now + 1], to_ego[0], out=to_ego[2])  # cos vx, -sin vx
-            torch.mul(track_y[step : now + 1], to_ego[1], out=to_ego[3])  # sin vy, cos vy
-            torch.add(to_ego[2], to_ego[3], out=own_xy)  # ego x, ego y
-            if step <= history:  # afterwards the window is all valid, and so is the buffer
-                own_valid.copy_(valid[step : now + 1])
-            x = own_flat
-            for weight, bias, target in encoder:
-                x = torch.addmm(bias, weight, x, out=target).relu_()
-            if attention is not None:
-                attention(now)
-            x = encoding
-            for weight, bias, target in head[:-1]:
-                x = torch.addmm(bias, weight, x, out=target).relu_()
-            weight, bias, target = head[-1]
-            torch.addmm(bias, weight, x, out=target)
-            step_change = change
-            if noise is not None:
-                torch.clamp(noise_log_std, max=MAX_LOG_NOISE, out=noisy).exp_().mul_(noise[step])
-                step_change = noisy.add_(change)
-            torch.mul(step_change[0], to_world[0], out=to_world[2])  # cx cos, cx sin
-            torch.mul(step_change[1], to_world[1], out=to_world[3])  # -cy sin, cy cos
-            torch.add(to_world[2], to_world[3], out=to_world[2])
-            velocity = torch.add(last, to_world[2], out=track_velocity[now + 1])
-            torch.add(track_position[now], velocity, alpha=dt, out=track_position[now + 1])
-            torch.add(robot_position, robot_velocity, alpha=dt, out=robot_position)
-        return track_position[history:].permute(2, 3, 0, 1)
-
-
-class _Attention:
-    """``MotionNet.context`` for one :class:`TorchRollout` call: its buffers and views, then one call per step."""
-
-    def __init__(
-        self, engine: TorchRollout, state: SceneState, track: Tensor, robot: Tensor, frames: Tensor,
-        encoding: Tensor, hidden: int,
-    ) -> None:
-        features = engine.config.features
-        self.radius = features.radius
-        self.neighbour, self.score_weight = engine.neighbour, engine.score
-        self.query_weight, self.query_bias = engine.query
-        groups, agents = state.present.shape
-        shape = (agents + 1, groups, agents)
-        pairs = Pairs.of(state)
-        self.static_mask = pairs.mask.contiguous()
-        self.encoding, self.context = encoding[:hidden], encoding[hidden:].view(-1, groups, agents)
-        # the neighbours (agents as j, then the robot) and the agents, broadcast to (4, J, G, A)
-        self.agents_as_neighbours = track.permute(0, 1, 3, 2)[..., None]  # [now]: (4, A, G, 1)
-        self.agents_as_centres = track[:, :, None]  # [now]: (4, 1, G, A)
-        self.robot = robot[:, None, :, None]  # (4, 1, G, 1)
-        relative = torch.empty(4, *shape)  # x, y, vx, vy of every neighbour minus the agent's
-        self.relative_agents, self.relative_robot = relative[:, :agents], relative[:, agents:]
-        self.squares = torch.empty(2, *shape)
-        self.relative_xy = relative[:2]
-        self.distance = torch.empty(shape)  # squared, then the distance (relative: in the pair features)
-        self.pair = torch.empty(features.neighbour_size, *shape)  # as neighbour_features
-        self.pair[-2:] = pairs.constant
-        self.pair_flat = self.pair.view(self.pair.shape[0], -1)
-        if features.relative_neighbours:
-            rotated = torch.empty(2, 2, 2, *shape)
-            self.distance_out = self.pair[4]
-            sources = (relative[0::2], relative[1::2], frames[0:2, None, None], frames[2:4, None, None])
-            self.others = None
-            target = self.pair[:4].view(2, 2, *shape)
-        else:  # the neighbours' velocities, not relative ones
-            rotated = torch.empty(2, 2, *shape)
-            self.distance_out = self.distance
-            self.others = torch.empty(2, *shape[:2], 1)
-            self.others[:, agents:] = robot[2:, None, :, None]
-            self.others_agents = self.others[:, :agents]
-            self.velocities_as_neighbours = track[:, 2:].permute(0, 1, 3, 2)[..., None]
-            sources = (self.others[0], self.others[1], frames[0:2, None], frames[2:4, None])
-            target = self.pair[:2].view(2, *shape)
-        self.rotation = (*sources, rotated[0], rotated[1], target)
-        self.radius = torch.tensor(features.radius)  # a float32 scalar: no conversion per step
-        self.embedding = torch.empty(self.neighbour.shape[0], *shape)
-        self.embedding_flat = self.embedding.view(self.embedding.shape[0], -1)
-        self.query = torch.empty(self.neighbour.shape[0], groups, agents)
-        self.query_flat, self.query_pairs = self.query.view(self.query.shape[0], -1), self.query[:, None]
-        self.score = torch.empty(shape)
-        self.score_flat = self.score.view(1, -1)
-        self.masked = torch.tensor(-1e4)  # the score of a pair outside the mask (MotionNet.context)
-        self.zero = torch.tensor(0.0)
-        # MotionNet.context's mask and weights have the mask's memory layout ((G, J, A)), which decides the
-        # order of its sum over the neighbours and which elements exp computes in vector lanes: so exp and
-        # that sum run in this layout too, everything else in the contiguous one (mixed layouts are slow)
-        self.mask = torch.empty(shape, dtype=torch.bool)
-        self.mask_strided = torch.empty_like(pairs.mask)
-        self.weight = torch.empty(shape)
-        self.weight_strided = torch.empty_like(pairs.mask, dtype=torch.float32)
-        self.top = torch.empty(groups, agents)
-        self.total = torch.empty(groups, agents)
-
-    def __call__(self, now: int) -> None:
-        """The context of step ``now`` (a row of the track) into the encoding's last rows."""
-        centres = self.agents_as_centres[now]
-        torch.sub(self.agents_as_neighbours[now], centres, out=self.relative_agents)
-        torch.sub(self.robot, centres, out=self.relative_robot)
-        torch.mul(self.relative_xy, self.relative_xy, out=self.squares)
-        torch.add(self.squares[0], self.squares[1], out=self.distance).clamp_min_(1e-12)
-        distance = torch.sqrt(self.distance, out=self.distance_out)
-        if self.others is not None:
-            self.others_agents.copy_(self.velocities_as_neighbours[now])
-        source_x, source_y, ego_x, ego_y, rotated_x, rotated_y, target = self.rotation
-        torch.mul(source_x, ego_x, out=rotated_x)
-        torch.mul(source_y, ego_y, out=rotated_y)
-        torch.add(rotated_x, rotated_y, out=target)
-        mask = torch.lt(distance, self.radius, out=self.mask).bitwise_and_(self.static_mask)
-        torch.mm(self.neighbour, self.pair_flat, out=self.embedding_flat)
-        torch.addmm(self.query_bias, self.query_weight, self.encoding, out=self.query_flat)
-        embedding = self.embedding.add_(self.query_pairs).relu_()
-        torch.mm(self.score_weight, self.embedding_flat, out=self.score_flat)
-        score = torch.where(mask, self.score, self.masked, out=self.weight)
-        score.sub_(torch.amax(score, dim=0, out=self.top)).clamp_min_(-50.0)
-        weight = self.weight_strided.copy_(score).exp_()
-        weight = torch.where(self.mask_strided.copy_(mask), weight, self.zero, out=weight)  # * mask, as >= 0
-        weight.div_(torch.sum(weight, dim=0, out=self.total).clamp_min_(1e-12))
-        torch.sum(embedding.mul_(self.weight.copy_(weight)), dim=1, out=self.context)
+            torch.clamp(noise_log_std, max=max_log_noise, out=noisy).exp_().mul_(step_noise[step])
+            step_change = noisy.add_(change)
+        torch.mul(step_change[0], frames[0::2], out=world[0])  # cx cos, cx sin
+        torch.mul(step_change[1], frames[1::2], out=world[1])  # -cy sin, cy cos
+        velocity = torch.add(track_velocity[now], world[0].add_(world[1]), out=track_velocity[now + 1])
+        torch.add(track_position[now], velocity, alpha=dt, out=track_position[now + 1])
+        torch.add(robot_now, robot_step, alpha=dt, out=robot_now)
+    return track_position[history:].permute(2, 3, 0, 1)
