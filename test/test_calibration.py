@@ -34,7 +34,7 @@ from dynoslam_predictor.calibration import (
     squared_mahalanobis,
     write_to_card,
 )
-from dynoslam_predictor.models import NUMPY_MAX_COPIES, WEIGHTS_DIR, forecast_from_samples, load_predictor
+from dynoslam_predictor.models import WEIGHTS_DIR, forecast_from_samples, load_predictor
 from dynoslam_predictor.service import walking_history
 
 torch.set_num_threads(1)
@@ -204,7 +204,7 @@ def test_card_round_trip(tmp_path: Path) -> None:
         CovarianceCalibration.from_dict({**calibration.to_dict(), 'format': 99})
 
 
-@pytest.mark.parametrize('samples', [NUMPY_MAX_COPIES - 1, 32])  # numpy rollout path, torch rollout path
+@pytest.mark.parametrize('samples', [16, 32])  # a degraded forecast, the full one
 def test_the_stochastic_predictor_publishes_the_calibrated_covariance(samples: int, tmp_path: Path) -> None:
     history = walking_history(6, 6, DT)
     history.positions[:2, :3] = np.nan

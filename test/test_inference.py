@@ -1,5 +1,5 @@
-"""The inference rollouts compute what ``network.rollout`` computes: numpy (the node's small batches) to float32
-rounding, the lean torch one (the default 32-sample forecast) bitwise."""
+"""The inference rollouts compute what ``network.rollout`` computes: numpy (the deterministic forecast) to float32
+rounding, the lean torch one (every Monte-Carlo forecast) bitwise."""
 
 from __future__ import annotations
 

@@ -25,9 +25,10 @@ forecast in every run, only the reported forecast changed; same means, so RMSE 1
 Cost model: one batched rollout of ``n + 1`` copies of the scene (the noise-free one and ``n`` samples) costs
 ``scale * (fixed_share + (1 - fixed_share) * (n + 1) / (full_samples + 1))``; the mean-only forecast is one
 copy. ``fixed_share`` is the part of the full forecast that does not grow with the samples (per-step operator
-overhead): the shipped GAT, 15 pedestrians, 20 steps, one thread (models.NUMPY_MAX_COPIES): mean-only 4.5 ms,
-8 samples 9 ms, 16 samples 13 ms, 32 samples 19-21 ms, which t = a + b (n + 1) fits with a = 4 ms, b = 0.48
-ms, so about 0.2. ``scale`` is a high quantile of the recent measurements,
+overhead): the shipped GAT, 15 pedestrians, 20 steps, one thread, ``LearnedPredictor.predict`` with the lean
+torch rollout (models.py; 2-core machine at load average 4.3, medians): mean-only (numpy) 4.1 ms, 4 samples
+4.1 ms, 8 samples 4.8 ms, 16 samples 6.2 ms, 32 samples 9.0 ms, which t = a + b (n + 1) fits with a = 3.2 ms,
+b = 0.175 ms, so about 0.35. ``scale`` is a high quantile of the recent measurements,
 each divided by its own shape factor, so a forecast measured at 8 samples also tells what 32 would cost, and
 the policy goes back up by itself once the machine is fast again.
 """
@@ -48,7 +49,7 @@ class DeadlineConfig:
     reserve: float = 0.02  # [s] kept for delivery after publishing and for scheduling jitter on a loaded machine
     full_samples: int = 32  # the forecast's sample count when there is time
     min_samples: int = 16  # fewest samples of a sampled forecast; below it, mean-only (see the module doc)
-    fixed_share: float = 0.2  # share of the full forecast's time independent of the sample count
+    fixed_share: float = 0.35  # share of the full forecast's time independent of the sample count
     window: int = 10  # recent handling times the scale is estimated from (1 s at 10 Hz)
     quantile: float = 1.0  # of the normalised recent times: the scale (their max: a spike degrades for 1 s)
 

@@ -1,10 +1,13 @@
-"""``MotionNet``'s autoregressive rollout for inference, in numpy (ROS-free): the node's forecast path.
+"""``MotionNet``'s autoregressive rollout for inference (ROS-free): in numpy (the deterministic forecast) and
+in lean torch (the Monte-Carlo forecasts, :class:`TorchRollout`).
 
-The same arithmetic as :func:`dynoslam_predictor.network.rollout` (features, attention, head, state update;
-the layout of :mod:`dynoslam_predictor.features`), with the weights copied out of the module once. Why:
-a forecast is ~20 steps x ~150 small tensor operations, and at these sizes the per-operation overhead is what
-costs, not the arithmetic: torch's dispatch costs several microseconds per operation where numpy's costs one
-or two. Training keeps the torch model (gradients); tests check that both rollouts agree.
+:class:`NumpyRollout` does the arithmetic of :func:`dynoslam_predictor.network.rollout` (features, attention,
+head, state update; the layout of :mod:`dynoslam_predictor.features`), with the weights copied out of the
+module once. Why: a forecast is ~20 steps x ~150 small tensor operations, and at these sizes the per-operation
+overhead is what costs, not the arithmetic: torch's dispatch from Python costs several microseconds per
+operation where numpy's costs one or two. :class:`TorchRollout` removes that overhead in torch instead (fewer
+operations on buffers made once, run as TorchScript) and keeps torch's kernels, so it is bitwise
+``network.rollout``. Training keeps the torch model (gradients); tests check that the rollouts agree.
 """
 
 from __future__ import annotations

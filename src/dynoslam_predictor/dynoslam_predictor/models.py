@@ -17,14 +17,6 @@ from dynoslam_predictor.interface import ForecastBatch, History, Predictor
 from dynoslam_predictor.network import MotionNet, NetConfig, noise_with_silent_first
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / 'weights'
-NUMPY_MAX_COPIES = 17
-"""Scene copies (samples + 1) up to which a forecast runs in numpy (:mod:`dynoslam_predictor.inference`), above
-it in torch. Measured, GAT, 15 pedestrians, 20 steps, one thread each (2-core machine shared with other work,
-medians): 1 copy numpy 4.5 ms / torch 10.3 ms, 9 copies 9.0 / 12.9, 17 copies 12.9 / 15.0, 33 copies 20.9 /
-19.2: numpy's per-operation overhead is lower, torch's kernels are faster on large arrays. The default 32-sample
-forecast stays in torch; the degraded ones (16 samples or fewer, mean-only) run in numpy."""
-
-
 def last_velocities(positions: np.ndarray, dt: float, steps: int = 1) -> np.ndarray:
     """(P, 2) mean velocity over the last ``steps`` finite displacements of each track (at least one exists)."""
     displacements = np.diff(positions[:, -(steps + 1) :], axis=1) / dt
@@ -88,7 +80,17 @@ class LearnedPredictor:
         self._torch_engine: TorchRollout | None = None
 
     def predict(self, history: History, horizon: int, num_samples: int = 0, seed: int = 0) -> ForecastBatch:
-        """Deterministic rollout, or ``num_samples`` (else the default) batched Monte-Carlo rollouts."""
+        """Deterministic rollout, or ``num_samples`` (else the default) batched Monte-Carlo rollouts.
+
+        The deterministic rollout runs in numpy (:class:`NumpyRollout`), the Monte-Carlo ones in
+        :class:`TorchRollout`, bitwise ``network.rollout``. Measured, shipped GAT, 15 pedestrians, 20 steps, one
+        thread, rollout alone (2-core machine at load average 4.2, medians): 1 copy numpy 4.4 ms / lean torch
+        3.0 ms, 9 copies 8.9 / 4.3, 17 copies 12.8 / 5.7; 33 copies (the default 32 samples) lean torch 8.1 ms,
+        ``network.rollout`` 19.5 ms (load 3.3). Numpy's lower per-operation overhead once made it the faster
+        engine below 17 copies; the lean torch rollout is faster at every size, so the degraded forecasts
+        (16 samples or fewer: ``deadline``) use it too and are cheaper than the full one, as the degradation
+        needs.
+        """
         _check_dt(self.dt, history.dt, self.name)
         count = num_samples or self.num_samples
         if len(history.positions) == 0:
@@ -100,13 +102,8 @@ class LearnedPredictor:
         with torch.inference_mode():
             generator = torch.Generator().manual_seed(seed)
             noise = noise_with_silent_first(horizon, 1, count + 1, len(history.positions), generator)
-            if count + 1 <= NUMPY_MAX_COPIES:
-                past, robot = (None if a is None else np.repeat(a, count + 1, axis=0) for a in self._past(history))
-                state = self.engine.state(past, robot, self.dt)
-                rollouts = self.engine(state, horizon, self.dt, noise.numpy(), self.noise_scale).astype(float)
-            else:
-                state = self._state(history).repeated(count + 1)
-                rollouts = self.torch_engine(state, horizon, self.dt, noise, self.noise_scale).double().numpy()
+            state = self._state(history).repeated(count + 1)
+            rollouts = self.torch_engine(state, horizon, self.dt, noise, self.noise_scale).double().numpy()
         forecast = forecast_from_samples(rollouts[1:], rollouts[0])
         if self.calibration is None:
             return forecast
@@ -125,14 +122,16 @@ class LearnedPredictor:
 
     @property
     def engine(self) -> NumpyRollout:
-        """The numpy copy of the network for small batches (made on first use: the weights are final then)."""
+        """The numpy copy of the network for the deterministic rollout (made on first use: the weights are final
+        then)."""
         if self._engine is None:
             self._engine = NumpyRollout(self.net)
         return self._engine
 
     @property
     def torch_engine(self) -> TorchRollout:
-        """The torch rollout for large batches: bitwise ``network.rollout``, in fewer operations (made on first use)."""
+        """The torch rollout of the Monte-Carlo forecasts: bitwise ``network.rollout`` in fewer operations (made on
+        first use)."""
         if self._torch_engine is None:
             self._torch_engine = TorchRollout(self.net)
         return self._torch_engine
