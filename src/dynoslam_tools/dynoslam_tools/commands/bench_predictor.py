@@ -11,6 +11,7 @@ import torch
 from dynoslam_common.models import ModelName
 from dynoslam_experiments.bench_predictor import LATENCY_GOAL_MS, MODELS, latency, synthetic_history
 from dynoslam_predictor.models import load_predictor
+from dynoslam_predictor.service import limit_blas_threads
 from dynoslam_tools.arguments import positive_int
 
 HELP = 'forecast latency of every model (stochastic GAT: samples x pedestrians x steps)'
@@ -38,6 +39,7 @@ def run(args: argparse.Namespace) -> dict:
     try:
         for threads in args.threads:
             torch.set_num_threads(threads)
+            limit_blas_threads(threads)  # numpy's too, as the node does (the deterministic models run in numpy)
             timing = {}
             for name in MODELS:
                 predictor = load_predictor(name, args.weights)
@@ -47,6 +49,7 @@ def run(args: argparse.Namespace) -> dict:
             results[f'threads_{threads}'] = timing
     finally:
         torch.set_num_threads(previous)
+    results['load_average_1min_after'] = os.getloadavg()[0]
     best = min(results[f'threads_{threads}']['gat_stochastic']['p95_ms'] for threads in args.threads)
     results |= {'goal_p95_ms': LATENCY_GOAL_MS, 'best_stochastic_p95_ms': best, 'meets_goal': best <= LATENCY_GOAL_MS}
     return results
