@@ -122,7 +122,7 @@ from dynoslam_common.parallel import Engine, EngineConfig, imap_episodes
 
 def work(seed, directory):
     Path(directory, f'started_{seed}').write_text(str(os.getpid()))
-    time.sleep(60)
+    time.sleep(600)  # far beyond the wait below: only a cancelled task lets the script end in time
     return seed
 
 if __name__ == '__main__':
@@ -162,9 +162,11 @@ def test_one_interrupt_cancels_the_ray_tasks_and_stops_the_instance(tmp_path: Pa
         time.sleep(0.05)
     workers = [int(p.read_text()) for p in tmp_path.glob('started_*')]
     os.kill(process.pid, signal.SIGINT)
-    assert process.wait(timeout=30.0) == 130
+    # Ray's shutdown of its local instance took over 30 s once in a full test run on 2 loaded cores; an uncancelled
+    # task would hold the script for its 600 s sleep
+    assert process.wait(timeout=120.0) == 130
     assert process.stdout.read().strip() == 'interrupted False'  # the connection shut down
-    deadline = time.monotonic() + 30.0
+    deadline = time.monotonic() + 60.0
     while _marked_processes(marker):  # the instance's processes (GCS, raylet, workers) end with it
         assert time.monotonic() < deadline, f'left running: {_marked_processes(marker)}'
         time.sleep(0.1)
