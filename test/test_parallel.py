@@ -115,7 +115,7 @@ def test_ray_gives_the_local_engines_episodes_in_seed_order(tmp_path: Path) -> N
 
 
 BUSY_RAY = '''
-import os, sys, time
+import os, signal, sys, time
 from functools import partial
 from pathlib import Path
 from dynoslam_common.parallel import Engine, EngineConfig, imap_episodes
@@ -126,6 +126,8 @@ def work(seed, directory):
     return seed
 
 if __name__ == '__main__':
+    # Ctrl-C as at a terminal, even when started from a background job (whose shell hands SIGINT down ignored)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         list(imap_episodes(partial(work, directory=sys.argv[1]), range(4), 2, EngineConfig(Engine.RAY)))
     except KeyboardInterrupt:
@@ -162,9 +164,7 @@ def test_one_interrupt_cancels_the_ray_tasks_and_stops_the_instance(tmp_path: Pa
         time.sleep(0.05)
     workers = [int(p.read_text()) for p in tmp_path.glob('started_*')]
     os.kill(process.pid, signal.SIGINT)
-    # Ray's shutdown of its local instance took over 30 s once in a full test run on 2 loaded cores; an uncancelled
-    # task would hold the script for its 600 s sleep
-    assert process.wait(timeout=120.0) == 130
+    assert process.wait(timeout=60.0) == 130  # an uncancelled task would hold the script for its 600 s sleep
     assert process.stdout.read().strip() == 'interrupted False'  # the connection shut down
     deadline = time.monotonic() + 60.0
     while _marked_processes(marker):  # the instance's processes (GCS, raylet, workers) end with it
