@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
 import json
 import os
@@ -158,19 +159,25 @@ def test_one_interrupt_cancels_the_ray_tasks_and_stops_the_instance(tmp_path: Pa
     env = {**os.environ, 'DYNOSLAM_RAY_TEST': str(tmp_path)}
     process = subprocess.Popen([sys.executable, str(script), str(tmp_path)], stdout=subprocess.PIPE, text=True,
                                env=env)
-    deadline = time.monotonic() + 90.0
-    while len(list(tmp_path.glob('started_*'))) < 2:  # both Ray workers busy in a task
-        assert process.poll() is None and time.monotonic() < deadline
-        time.sleep(0.05)
-    workers = [int(p.read_text()) for p in tmp_path.glob('started_*')]
-    os.kill(process.pid, signal.SIGINT)
-    assert process.wait(timeout=60.0) == 130  # an uncancelled task would hold the script for its 600 s sleep
-    assert process.stdout.read().strip() == 'interrupted False'  # the connection shut down
-    deadline = time.monotonic() + 60.0
-    while _marked_processes(marker):  # the instance's processes (GCS, raylet, workers) end with it
-        assert time.monotonic() < deadline, f'left running: {_marked_processes(marker)}'
-        time.sleep(0.1)
-    assert not any(Path(f'/proc/{pid}').exists() for pid in workers)
+    try:
+        deadline = time.monotonic() + 90.0
+        while len(list(tmp_path.glob('started_*'))) < 2:  # both Ray workers busy in a task
+            assert process.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        workers = [int(p.read_text()) for p in tmp_path.glob('started_*')]
+        os.kill(process.pid, signal.SIGINT)
+        assert process.wait(timeout=60.0) == 130  # an uncancelled task would hold the script for its 600 s sleep
+        assert process.stdout.read().strip() == 'interrupted False'  # the connection shut down
+        deadline = time.monotonic() + 60.0
+        while _marked_processes(marker):  # the instance's processes (GCS, raylet, workers) end with it
+            assert time.monotonic() < deadline, f'left running: {_marked_processes(marker)}'
+            time.sleep(0.1)
+        assert not any(Path(f'/proc/{pid}').exists() for pid in workers)
+    finally:  # a failed run leaves no Ray instance behind
+        process.kill()
+        for pid in _marked_processes(marker):
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
 
 
 # -- the Ray engine's errors (no ray needed) -------------------------------------------------------------------
