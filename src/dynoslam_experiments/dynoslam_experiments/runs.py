@@ -70,13 +70,13 @@ def shipped_weights() -> str:
         return 'unknown'
     directory = Path(next(iter(spec.submodule_search_locations))) / 'weights'
     parts = []
-    for model in sorted(LEARNED_MODELS):
-        weights, card = directory / f'{model}.pt', directory / f'{model}.json'
+    for network in sorted({model.network for model in LEARNED_MODELS}):  # one file per network, both rollouts
+        weights, card = directory / f'{network}.pt', directory / f'{network}.json'
         if not weights.is_file():
             continue
         commit = json.loads(card.read_text()).get('commit', '?') if card.is_file() else '?'
         digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:12]
-        parts.append(f'{model}.pt {digest} (card commit {str(commit)[:7]})')
+        parts.append(f'{network}.pt {digest} (card commit {str(commit)[:7]})')
     return ', '.join(parts) or 'none'
 
 
