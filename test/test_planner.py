@@ -305,3 +305,28 @@ def test_within_the_stop_radius_the_plan_is_a_stop(planner: MpcPlanner) -> None:
     assert planner.at_goal((GOAL[0] - 0.9 * radius, GOAL[1], 0.0), GOAL)
     short = planner.plan((GOAL[0] - 1.5 * radius, GOAL[1], 0.0), GOAL, [])
     assert short.status is PlanStatus.OPTIMAL and short.speed > 0.0
+
+
+def walking_down(x: float, start_y: float, speed: float) -> PedestrianForecast:
+    """A certain forecast of a pedestrian walking in -y along x, from start_y at 0.1 s per step."""
+    k = np.arange(1, CONFIG.horizon + 1)
+    means = np.column_stack([np.full(len(k), x), start_y - speed * CONFIG.dt * k])
+    return PedestrianForecast(0, CONFIG.dt, means, np.zeros((len(k), 2, 2)))
+
+
+def test_a_pedestrian_forecast_to_cross_the_goal_after_the_arrival_does_not_hold_the_robot_off() -> None:
+    """The constraints fade out at the goal: the robot stops there, so the steps after its arrival do not count.
+
+    The pedestrian reaches the goal 2 s from now; the robot, 0.6 m short and facing it, needs about 0.5 s. With
+    the relaxation the plan ends at the goal; with whole constraints it ends out of the pedestrian's way.
+    """
+    pose, goal, crossing = (5.4, 0.0, 0.0), GOAL, [walking_down(GOAL[0], 2.0, 1.0)]
+    relaxed = MpcPlanner(CONFIG).plan(pose, goal, crossing, (1.0, 0.0))
+    whole = MpcPlanner(dataclasses.replace(CONFIG, relax_at_goal=False)).plan(pose, goal, crossing, (1.0, 0.0))
+    assert relaxed.status is PlanStatus.OPTIMAL and whole.status is PlanStatus.OPTIMAL
+    assert math.dist(relaxed.trajectory[-1, :2], goal) < CONFIG.stop_radius
+    assert math.dist(whole.trajectory[-1, :2], goal) > 0.5
+    for plan in (relaxed, whole):  # before the arrival, both keep clear of the pedestrian
+        distances = np.linalg.norm(plan.trajectory[1:, :2] - crossing[0].means, axis=1)
+        arriving = np.linalg.norm(plan.trajectory[1:, :2] - np.array(goal), axis=1) > 2 * CONFIG.stop_radius
+        assert (distances[arriving] >= CLEARANCE).all()

@@ -74,6 +74,7 @@ class PlannerConfig:
     max_rescreens: int = 2  # re-solves when a pedestrian without a slot is violated by the solution
     safety_margin: float = 0.1  # [m] added to the radii in the NLP (sampling at 10 Hz, tracking errors)
     stop_radius: float = 0.1  # [m] within it of the goal (estimated pose) the plan is a stop: GOAL_REACHED
+    relax_at_goal: bool = True  # constraints fade out at the goal (scale stop_radius): there the robot stops
     goal_weight: float = 1.0  # per step, on the pseudo-Huber distance to the goal
     terminal_weight: float = 20.0  # extra weight of the last step's goal distance
     goal_huber_radius: float = 0.5  # [m] pseudo-Huber scale: quadratic inside, linear outside
@@ -290,7 +291,8 @@ class MpcPlanner:
             messages.append(solution.message)
             controls = solution.controls
             positions = _rollout(state, controls, self.config.dt)[1:, :2]
-            if not (_violations(positions, ellipses) & ~slots.assigned).any():
+            violated = _violations(positions, ellipses, self._arrival_weights(positions, goal))
+            if not (violated & ~slots.assigned).any():
                 return _Solution(controls, ', '.join(messages))
         return _Solution(controls, ', '.join(messages) + '; pedestrians without a slot still violated')
 
@@ -310,13 +312,18 @@ class MpcPlanner:
         return candidates[int(np.argmin(self._guess_cost(state, goal, candidates, ellipses)))]
 
     def _go_to_goal(self, state: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        """Controls (N, 2) of a proportional heading controller at up to half speed."""
+        """Controls (N, 2) of a proportional heading controller at up to half speed.
+
+        Near the goal the speed is three times the distance (per second): the guess is within half the stop
+        radius 1 s after passing 1 m and waits there, the plan the goal's constraint relaxation is for.
+        """
         cfg = self.config
         controls = np.zeros((cfg.horizon, _NU))
         x, y, theta = state[:3]
         for k in range(cfg.horizon):
             error = _wrap(math.atan2(goal[1] - y, goal[0] - x) - theta)
-            speed = 0.5 * cfg.max_speed * max(0.0, math.cos(error)) * min(1.0, math.hypot(goal[0] - x, goal[1] - y))
+            distance = math.hypot(goal[0] - x, goal[1] - y)
+            speed = max(0.0, math.cos(error)) * min(0.5 * cfg.max_speed, 3.0 * distance)
             controls[k] = self._clip((speed, 1.5 * error))
             x, y = x + controls[k, 0] * math.cos(theta) * cfg.dt, y + controls[k, 0] * math.sin(theta) * cfg.dt
             theta += controls[k, 1] * cfg.dt
@@ -342,8 +349,28 @@ class MpcPlanner:
         ).ravel()
         if len(ellipses.means):
             quadratic = _quadratic(positions[:, None], ellipses.means[None], ellipses.inverse[None])  # (C, P, N)
-            cost += cfg.slack_weight * np.maximum(0.0, 1.0 - quadratic).sum(axis=(1, 2))
+            weights = self._arrival_weights(positions, goal)[:, None]  # (C, 1, N)
+            cost += cfg.slack_weight * np.maximum(0.0, weights * (1.0 - quadratic) - (1.0 - weights)).sum(axis=(1, 2))
         return cost
+
+    def _arrival_weights(self, positions: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """The constraints' weight (...,) at ``positions`` (..., 2): 1, fading to 0 at the goal (``relax_at_goal``).
+
+        Why: a plan ends where the robot stops, at the goal, and a stopped robot does not move away from anyone
+        (``GOAL_REACHED`` is a zero command); constraints on the steps after its arrival describe nothing that
+        is executed, yet kept whole they hold the robot off its goal whenever a pedestrian is forecast to pass
+        within the inflated radius (0.75 m + 1 sigma) of it in the next 2 s. On seed 0 of the default scenario
+        the robot stood 0.45 m from its goal for seconds that way. A step's constraint g >= 0 becomes
+        w g + (1 - w) >= 0, blended towards a satisfied constant rather than scaled: a constraint identically 0
+        at the goal is a pole of the interior point's log barrier and pushed plans off the goal (measured:
+        solver failures and 30-40 iterations near it). The weight w (``_arrival_weight``) is 0 within
+        half the stop radius and 1 from twice it (0.2 m, inside the simulator's success radius of 0.3 m), so
+        every step before the arrival keeps its constraints; the first step is checked in full
+        (``_unsafe_first_step``).
+        """
+        if not self.config.relax_at_goal:
+            return np.ones(positions.shape[:-1])
+        return _arrival_weight(np.linalg.norm(positions - goal, axis=-1), self.config.stop_radius, np)
 
     def _slots(self, positions: np.ndarray, ellipses: _Ellipses) -> _Slots:
         """Per step, the ``constraints_per_step`` ellipses with the smallest clearance bound from ``positions``."""
@@ -438,6 +465,13 @@ class MpcPlanner:
         return Plan(0.0, angular_speed, PlanStatus.FALLBACK, reason, time.perf_counter() - start, trajectory)
 
 
+def _arrival_weight(distance, stop_radius: float, lib):
+    """0 within stop_radius / 2 of the goal, 1 from 2 stop_radius, a C1 smoothstep between; ``lib``: np or ca."""
+    inner, outer = 0.5 * stop_radius, 2.0 * stop_radius
+    x = lib.fmin(lib.fmax((distance - inner) / (outer - inner), 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
 def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
     """Angle(s) in [-pi, pi)."""
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
@@ -501,9 +535,15 @@ def _slot_values(positions: np.ndarray, params: np.ndarray) -> np.ndarray:
     return params[..., 5] * (params[..., 6] * (quadratic - 1.0) + (1.0 - params[..., 6]) * (half_plane - 1.0))
 
 
-def _violations(positions: np.ndarray, ellipses: _Ellipses, tolerance: float = 1e-3) -> np.ndarray:
-    """(P, N): the position (N, 2) of that step is inside that pedestrian's ellipse."""
-    return _quadratic(positions[None], ellipses.means, ellipses.inverse) < 1.0 - tolerance
+def _violations(
+    positions: np.ndarray, ellipses: _Ellipses, weights: np.ndarray | float = 1.0, tolerance: float = 1e-3
+) -> np.ndarray:
+    """(P, N): the position (N, 2) of that step is inside that pedestrian's ellipse, by the constraint as weighted.
+
+    ``weights`` (N,) are the arrival weights: the constraint is weight (q - 1) + (1 - weight) >= 0.
+    """
+    quadratic = _quadratic(positions[None], ellipses.means, ellipses.inverse)
+    return weights * (quadratic - 1.0) + (1.0 - weights) < -tolerance
 
 
 def _tracking_cost(cfg: PlannerConfig) -> ca.Function:
@@ -550,6 +590,9 @@ def _build_nlp(cfg: PlannerConfig) -> _Nlp:
         half_plane = slot[:, 7] * dx + slot[:, 8] * dy
         variables += [x, u, s]
         value = slot[:, 6] * (quadratic - 1) + (1 - slot[:, 6]) * (half_plane - 1)
+        if cfg.relax_at_goal:  # blended with a satisfied constant, never identically 0 (a log barrier's pole)
+            weight = _arrival_weight(ca.sqrt(ca.sumsqr(following[:2] - goal) + 1e-12), cfg.stop_radius, ca)
+            value = weight * value + (1 - weight)
         constraints += [states[i + 1] - following, slot[:, 5] * value + s]
         equality += [True] * _NX + [False] * k
         cost += cfg.slack_weight * ca.sum1(s)

@@ -6,7 +6,9 @@ Every ``1 / rate`` s of the node clock (sim time under the launcher) it publishe
 * the MPC command from the last pose towards ``goal`` around the last predictions, if the pose is fresh
   and the predictions at most ``max_forecast_age`` old: a forecast stamped t0 used at tick time t plans with
   its steps from t on (shifted by its age t - t0, interpolated, extrapolated past its last step:
-  :mod:`dynoslam_planner.forecast_age`), so a late forecast keeps the robot moving;
+  :mod:`dynoslam_planner.forecast_age`), so a late forecast keeps the robot moving; the pose, stamped
+  s < t, is carried forward to t over the commands this node sent since s (:mod:`dynoslam_planner.latency`),
+  so the robot and the pedestrians are planned from the same instant, the one the new command starts at;
 * with ``cvm_fallback``, when the predictions are older than ``max_forecast_age`` or missing (the predictor
   died or is restarting) but the backend's ``slam/pedestrians`` are that fresh: constant-velocity forecasts of
   them (:func:`dynoslam_common.forecasts.constant_velocity`, their position covariance, the shared
@@ -32,6 +34,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -50,10 +53,12 @@ from dynoslam_common.ros_time import from_stamp, to_stamp
 from dynoslam_common.throttle import CauseThrottle, cause_of
 from dynoslam_msgs.msg import AgentStateArray, PedestrianPrediction, PlannerStatus, PredictionArray
 from dynoslam_planner.forecast_age import forecast_at
+from dynoslam_planner.latency import SentCommand, pose_at
 from dynoslam_planner.mpc import MpcPlanner, PlannerConfig, PlanStatus
 from dynoslam_planner.warm_up import warm_up
 
 WARN_PERIOD_S = 2.0
+SENT_COMMANDS = 50  # commands kept to carry a pose forward: 5 s at 10 Hz, beyond any pose_timeout in use
 STATUS_QOS = reliable(10)  # planner/status: one per tick, for monitors and recorders
 
 
@@ -145,6 +150,7 @@ class MpcPlannerNode(Node):
         self.cvm_obstacles: list[PedestrianForecast] | None = None  # CVM of the last slam/pedestrians (fallback)
         self.pedestrians_stamp_ns = 0
         self.command = (0.0, 0.0)  # last published (v, omega), the core's current command
+        self.sent: deque[SentCommand] = deque(maxlen=SENT_COMMANDS)  # what the pose is carried forward over
         self.last_plan = None
         log = self.get_logger().error
         self.cmd_pub = self.create_publisher(
@@ -211,6 +217,7 @@ class MpcPlannerNode(Node):
                 self.goal = (goal[0], goal[1])
                 self.pose = self.obstacles = self.cvm_obstacles = None
                 self.static_obstacles = []
+                self.sent.clear()
                 self.get_logger().info(f'new goal {self.goal}')
 
     def decide(self, now_ns: int, status: PlannerStatus) -> tuple[float, float]:
@@ -225,7 +232,8 @@ class MpcPlannerNode(Node):
             status.message = 'no fresh slam/robot_pose: stopping'
             self.warn(status.message)
             return 0.0, 0.0
-        if self.core.at_goal(self.pose, self.goal):
+        start = pose_at(self.pose, self.pose_stamp_ns * 1e-9, list(self.sent), now_ns * 1e-9)
+        if self.core.at_goal(start, self.goal):
             status.status, status.message = PlannerStatus.GOAL_REACHED, 'goal reached: stopping'
             self.get_logger().info(status.message, throttle_duration_sec=WARN_PERIOD_S)
             return 0.0, 0.0
@@ -246,7 +254,7 @@ class MpcPlannerNode(Node):
             self.warn(status.message)
             return 0.0, 0.0
         status.forecast_shift, status.obstacles = aged.shift, len(aged.obstacles) + len(self.static_obstacles)
-        plan = self.core.plan(self.pose, self.goal, aged.obstacles + self.static_obstacles, self.command)
+        plan = self.core.plan(start, self.goal, aged.obstacles + self.static_obstacles, self.command)
         self.last_plan = plan
         status.solve_time, status.message = plan.solve_time_s, fallback + plan.message
         status.status = {
@@ -267,7 +275,10 @@ class MpcPlannerNode(Node):
         now_ns = self.get_clock().now().nanoseconds
         status = PlannerStatus(solve_time=0.0, obstacles=0)
         status.header.stamp, status.header.frame_id = to_stamp(now_ns), 'map'
+        if self.sent and now_ns * 1e-9 < self.sent[-1].time:  # the clock jumped back (a bag loop)
+            self.sent.clear()
         self.command = self.decide(now_ns, status)
+        self.sent.append(SentCommand(now_ns * 1e-9, *self.command))
         message = Twist()
         message.linear.x, message.angular.z = self.command
         self.cmd_pub.publish(message)
