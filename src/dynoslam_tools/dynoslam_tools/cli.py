@@ -21,7 +21,7 @@ from dynoslam_common.models import LEARNED_MODELS
 from dynoslam_common.parallel import EngineUnavailable, add_engine_arguments, engine_config
 from dynoslam_common.readiness import DEFAULT_READY_TIMEOUT_S
 from dynoslam_common.ros_env import Discovery
-from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
+from dynoslam_common.seeds import HELD_OUT_FIRST_SEED, MAIN_JOB_SEED
 from dynoslam_experiments.runs import machine
 from dynoslam_sim.scenario import Reaction, ScenarioFamily
 from dynoslam_tools.arguments import (
@@ -454,7 +454,8 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
         return p
 
     launch = command('launch', cmd_launch, 'run the node graph on one seeded scenario')
-    launch.add_argument('--seed', type=int, default=0, help='scenario seed (default 0)')
+    launch.add_argument('--seed', type=int, default=MAIN_JOB_SEED,
+                        help=f'scenario seed (default {MAIN_JOB_SEED}: held out, dynoslam_common.seeds.MAIN_JOB_SEED)')
     launch.add_argument(
         '--rate', type=positive_float, default=1.0, help='real-time factor of the simulation (default 1)'
     )
