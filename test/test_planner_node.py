@@ -210,3 +210,23 @@ def test_the_cvm_fallback_forecasts_the_backends_pedestrians_at_constant_velocit
     assert forecast.pedestrian == 4 and forecast.horizon == config.horizon
     assert forecast.means[-1] == pytest.approx([1.0 + 0.5 * t, 0.0])
     assert forecast.covariances[-1][0, 0] == pytest.approx(0.01 + CVM_ACCELERATION_DENSITY * t**3 / 3)
+
+
+def test_the_plan_starts_from_the_pose_carried_over_the_command_being_executed(graph) -> None:
+    """The pose of the last tick, carried over the command sent then, is where the new command starts from."""
+    from dynoslam_planner.latency import SentCommand
+
+    planner, _ = graph()
+    now_ns = 10_000_000_000
+    planner.pose, planner.pose_stamp_ns = (0.0, 0.0, 0.0), now_ns - 100_000_000  # 0.1 s old
+    planner.obstacles, planner.predictions_stamp_ns = [], now_ns
+    planner.sent.extend([SentCommand(9.8, 0.0, 0.0), SentCommand(9.9, 1.5, 0.5)])  # executing since 9.9 s
+    planner.command = (1.5, 0.5)
+    command = planner.decide(now_ns, PlannerStatus())
+
+    carried = (1.5 / 0.5 * math.sin(0.05), 1.5 / 0.5 * (1 - math.cos(0.05)), 0.05)  # 0.1 s on the arc
+    core = MpcPlanner(planner_config(planner.params))
+    reference = core.plan(carried, GOAL, [], (1.5, 0.5))
+    stale = MpcPlanner(planner_config(planner.params)).plan((0.0, 0.0, 0.0), GOAL, [], (1.5, 0.5))
+    assert command == pytest.approx((reference.speed, reference.angular_speed), abs=1e-6)
+    assert command != pytest.approx((stale.speed, stale.angular_speed), abs=1e-6)

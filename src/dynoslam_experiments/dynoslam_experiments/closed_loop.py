@@ -290,8 +290,10 @@ def run_episode(
     command = (0.0, 0.0)
     # The node graph plans from the estimate of the last tick and its command reaches the simulator a tick later
     # (measured: forecasts 100 ms old at the planner, `dynoslam graph-eval`); ``command_delay_ticks`` = 1 (the
-    # default) models it. Without it, on seeds 6000-6049 with SLAM and the stochastic GAT, the in-process loop
-    # succeeded in 100 % against the graph's 96 % (collisions 1 against 2); with it, 98 % (collisions 3).
+    # default) models it, and the plan starts from the pose carried over the queued commands with the forecasts
+    # shifted as long, as the node does (dynoslam_planner.latency). On seeds 6000-6049 with SLAM and the
+    # stochastic GAT: in-process 100 % success (collisions 2), the graph 98 % (1), fallbacks 1.86 and 1.76 per
+    # episode (docs/results/graph_eval.md).
     planned: list[tuple[float, float]] = [(0.0, 0.0)] * config.command_delay_ticks
     distances, solve_times, fallbacks, path = [], [], 0, [np.array(scenario.robot_start[:2])]
     crowd, gaps = [], []
