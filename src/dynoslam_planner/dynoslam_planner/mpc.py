@@ -50,6 +50,7 @@ LOG = logging.getLogger(__name__)
 
 _NX, _NU = 5, 2  # state (x, y, theta, v_prev, omega_prev), control (v, omega)
 _SLOT_FIELDS = 9  # mu_x, mu_y, A_xx, A_xy, A_yy, mask, quadratic (1) or half-plane (0), normal_x, normal_y
+_HEAD = 3  # parameters before the slots: the goal (local frame) and whether the constraints relax at it
 
 
 def chi2_quantile_2dof(confidence: float) -> float:
@@ -353,6 +354,16 @@ class MpcPlanner:
             cost += cfg.slack_weight * np.maximum(0.0, weights * (1.0 - quadratic) - (1.0 - weights)).sum(axis=(1, 2))
         return cost
 
+    def _relaxes(self, goal: np.ndarray) -> bool:
+        """The constraints relax at the goal (``goal`` in the local frame) only when a plan can get there.
+
+        "Can get there": within the horizon's distance at the go-to-goal guess's half speed (1.8 m). Farther,
+        the NLP is the plain one, with no extra curvature to cost iterations.
+        """
+        cfg = self.config
+        reach = 0.5 * cfg.max_speed * cfg.dt * cfg.horizon
+        return cfg.relax_at_goal and float(np.hypot(*goal)) <= reach
+
     def _arrival_weights(self, positions: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """The constraints' weight (...,) at ``positions`` (..., 2): 1, fading to 0 at the goal (``relax_at_goal``).
 
@@ -368,9 +379,9 @@ class MpcPlanner:
         every step before the arrival keeps its constraints; the first step is checked in full
         (``_unsafe_first_step``).
         """
-        if not self.config.relax_at_goal:
+        if not self._relaxes(goal):
             return np.ones(positions.shape[:-1])
-        return _arrival_weight(np.linalg.norm(positions - goal, axis=-1), self.config.stop_radius, np)
+        return _arrival_weight(np.sum((positions - goal) ** 2, axis=-1), self.config.stop_radius)
 
     def _slots(self, positions: np.ndarray, ellipses: _Ellipses) -> _Slots:
         """Per step, the ``constraints_per_step`` ellipses with the smallest clearance bound from ``positions``."""
@@ -400,7 +411,8 @@ class MpcPlanner:
         lbx[:_NX] = ubx[:_NX] = state
         try:
             result = nlp.solver(
-                x0=guess, p=np.concatenate([goal, params.ravel()]), lbx=lbx, ubx=ubx, lbg=nlp.lbg, ubg=nlp.ubg
+                x0=guess, p=np.concatenate([goal, [self._relaxes(goal)], params.ravel()]), lbx=lbx, ubx=ubx,
+                lbg=nlp.lbg, ubg=nlp.ubg,
             )
             stats = nlp.solver.stats()
         except Exception as error:  # any solver error is a fallback, never an exception
@@ -465,11 +477,14 @@ class MpcPlanner:
         return Plan(0.0, angular_speed, PlanStatus.FALLBACK, reason, time.perf_counter() - start, trajectory)
 
 
-def _arrival_weight(distance, stop_radius: float, lib):
-    """0 within stop_radius / 2 of the goal, 1 from 2 stop_radius, a C1 smoothstep between; ``lib``: np or ca."""
-    inner, outer = 0.5 * stop_radius, 2.0 * stop_radius
-    x = lib.fmin(lib.fmax((distance - inner) / (outer - inner), 0.0), 1.0)
-    return x * x * (3.0 - 2.0 * x)
+def _arrival_weight(squared_distance: np.ndarray | ca.SX, stop_radius: float) -> np.ndarray | ca.SX:
+    """d^2 / (d^2 + r^2) with r = stop_radius / 2: 0 at the goal, 1/2 at r, 0.97 at 0.3 m, 0.99 at 0.5 m.
+
+    Rational and smooth (no square root, no kink): with the blend w g + (1 - w) >= 0 and g >= -1, a step within
+    r of the goal satisfies every constraint, and the weight costs the interior point few iterations.
+    """
+    scale = (0.5 * stop_radius) ** 2
+    return squared_distance / (squared_distance + scale)
 
 
 def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
@@ -577,22 +592,22 @@ def _tracking_cost(cfg: PlannerConfig) -> ca.Function:
 def _build_nlp(cfg: PlannerConfig) -> _Nlp:
     """Multiple shooting, variables per stage [x_k, u_k, s_k] then x_N, constraints per stage (fatrop's order)."""
     n, k, dt = cfg.horizon, cfg.constraints_per_step, cfg.dt
-    params = ca.SX.sym('p', 2 + n * k * _SLOT_FIELDS)
-    goal = params[:2]
+    params = ca.SX.sym('p', _HEAD + n * k * _SLOT_FIELDS)
+    goal, relax = params[:2], params[2]  # relax: 1 when the goal is within the horizon's reach, else 0
     states = [ca.SX.sym(f'x{i}', _NX) for i in range(n + 1)]
     variables, constraints, equality, cost, controls = [], [], [], 0, []
     for i in range(n):
         x, u, s = states[i], ca.SX.sym(f'u{i}', _NU), ca.SX.sym(f's{i}', k)
         following = ca.vertcat(x[0] + u[0] * ca.cos(x[2]) * dt, x[1] + u[0] * ca.sin(x[2]) * dt, x[2] + u[1] * dt, u)
-        slot = ca.reshape(params[2 + i * k * _SLOT_FIELDS : 2 + (i + 1) * k * _SLOT_FIELDS], _SLOT_FIELDS, k).T
+        slot = ca.reshape(params[_HEAD + i * k * _SLOT_FIELDS : _HEAD + (i + 1) * k * _SLOT_FIELDS], _SLOT_FIELDS, k).T
         dx, dy = following[0] - slot[:, 0], following[1] - slot[:, 1]
         quadratic = slot[:, 2] * dx**2 + 2 * slot[:, 3] * dx * dy + slot[:, 4] * dy**2
         half_plane = slot[:, 7] * dx + slot[:, 8] * dy
         variables += [x, u, s]
         value = slot[:, 6] * (quadratic - 1) + (1 - slot[:, 6]) * (half_plane - 1)
         if cfg.relax_at_goal:  # blended with a satisfied constant, never identically 0 (a log barrier's pole)
-            weight = _arrival_weight(ca.sqrt(ca.sumsqr(following[:2] - goal) + 1e-12), cfg.stop_radius, ca)
-            value = weight * value + (1 - weight)
+            weight = _arrival_weight(ca.sumsqr(following[:2] - goal), cfg.stop_radius)
+            value = value + relax * (1 - weight) * (1 - value)
         constraints += [states[i + 1] - following, slot[:, 5] * value + s]
         equality += [True] * _NX + [False] * k
         cost += cfg.slack_weight * ca.sum1(s)
