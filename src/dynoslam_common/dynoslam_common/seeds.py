@@ -20,12 +20,13 @@ MAIN_JOB_SEED = 6004
 reactive pedestrians).
 
 Why not seed 0, the default until 2026-12-16: seed 0 is a training episode of every shipped model, and its
-outcome is chaotic. In-process (SLAM, stochastic GAT, the planner of commit d4c801f) it reached its goal with a
-command delay of 0 or 1 tick (7.0 / 7.5 s) and timed out with 2 or 3; the graph reached it in 1 of 3 runs at
-the same commit (7.3 s) and in 3 of 7 before. A single run of such an episode shows the timing jitter of the
+outcome is chaotic. In-process (SLAM, stochastic GAT, the planner of commit 0a80b26) it reaches its goal with a
+command delay of 0 or 1 tick (7.0 / 7.4 s) and times out with 2 or 3; the graph reached it in 1 of 3 runs at
+d4c801f (7.3 s) and in 3 of 7 before. A single run of such an episode shows the timing jitter of the
 machine, not the graph. The rule: the first held-out seed with a crowd (at least 10 pedestrians, two thirds
 of the scenario's 15) that reaches its goal without a collision at command delays 0-3 with times to goal within
-1 s of each other. Measured on seeds 6000-6019: 6004 (14 pedestrians, 5.0 / 5.2 / 5.5 / 5.7 s); before it, 6000
+1 s of each other. Measured on seeds 6000-6019 at d4c801f: 6004 (14 pedestrians, 5.0 / 5.2 / 5.5 / 5.7 s; at
+0a80b26 5.0 / 5.2 / 5.5 / 5.6 s, and `make run` reached it at 5.1 s in 3 of 3 runs); before it, 6000
 and 6001 collide or fail at some delay, 6002 (9 pedestrians) varies from 8.0 to 15.9 s, 6003 has 6 pedestrians.
 This is a choice of demonstration, not a figure: the rate over unselected held-out seeds is graph-eval's
 (docs/results/graph_eval.md).

@@ -292,7 +292,7 @@ def run_episode(
     # (measured: forecasts 100 ms old at the planner, `dynoslam graph-eval`); ``command_delay_ticks`` = 1 (the
     # default) models it, and the plan starts from the pose carried over the queued commands with the forecasts
     # shifted as long, as the node does (dynoslam_planner.latency). On seeds 6000-6049 with SLAM and the
-    # stochastic GAT: in-process 100 % success (collisions 2), the graph 98 % (1), fallbacks 1.86 and 1.76 per
+    # stochastic GAT: in-process 98 % success (collisions 2), the graph 98 % (0), fallbacks 0.92 and 0.98 per
     # episode (docs/results/graph_eval.md).
     planned: list[tuple[float, float]] = [(0.0, 0.0)] * config.command_delay_ticks
     distances, solve_times, fallbacks, path = [], [], 0, [np.array(scenario.robot_start[:2])]
