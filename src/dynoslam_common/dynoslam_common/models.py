@@ -19,15 +19,17 @@ class ModelName(enum.StrEnum):
     GAT = 'gat'  # graph attention over the neighbours and the robot, deterministic rollout
     MLP_STOCHASTIC = 'mlp_stochastic'  # the MLP with its learned noise, Monte-Carlo rollouts
     GAT_STOCHASTIC = 'gat_stochastic'  # the GAT with its learned noise, Monte-Carlo rollouts
+    GAT_FLOW = 'gat_flow'  # conditional flow matching on the frozen GAT's embedding, sampled by Euler steps
 
     @property
     def stochastic(self) -> bool:
-        """Monte-Carlo rollouts: the covariance comes from samples."""
-        return self in (ModelName.MLP_STOCHASTIC, ModelName.GAT_STOCHASTIC)
+        """The covariance comes from samples (Monte-Carlo rollouts, or the flow's samples)."""
+        return self in (ModelName.MLP_STOCHASTIC, ModelName.GAT_STOCHASTIC, ModelName.GAT_FLOW)
 
     @property
     def network(self) -> str | None:
-        """The weights' file stem (``mlp`` or ``gat``: one network serves both rollouts), None for CVM."""
+        """The weights' file stem (``mlp`` or ``gat``: one network serves both rollouts; ``gat_flow``: its own
+        file, which holds the frozen GAT encoder too), None for CVM."""
         return None if self is ModelName.CVM else self.value.removesuffix('_stochastic')
 
     @property
@@ -44,5 +46,7 @@ class ModelName(enum.StrEnum):
 
 
 SHIPPED_MODELS = (ModelName.CVM, ModelName.MLP, ModelName.GAT, ModelName.GAT_STOCHASTIC)
-"""What the nodes and the command line offer (the MLP's noise is not calibrated for shipping)."""
+"""What the nodes and the command line offer (the MLP's noise is not calibrated for shipping). ``gat_flow`` is
+not among them: it is measured offline only (docs/predictor.md), though ``load_predictor`` and the predictor node
+serve it by name."""
 LEARNED_MODELS = tuple(m for m in SHIPPED_MODELS if m.learned)

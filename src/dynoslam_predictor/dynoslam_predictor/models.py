@@ -47,7 +47,7 @@ class CvmPredictor:
         return ForecastBatch(means=means, covariances=covariances, samples=samples)
 
 
-def _check_dt(expected: float, actual: float, what: str) -> None:
+def check_dt(expected: float, actual: float, what: str) -> None:
     """Raise if a model trained at ``expected`` s is asked to run at ``actual`` s."""
     if abs(expected - actual) > 1e-6:
         raise ValueError(f'{what} was trained with dt = {expected} s, not {actual} s')
@@ -74,7 +74,7 @@ class LearnedPredictor:
         self.num_samples = num_samples  # used when predict() is called with num_samples = 0
         self.noise_scale = noise_scale
         if calibration is not None:
-            _check_dt(calibration.dt, dt, 'the covariance calibration')
+            check_dt(calibration.dt, dt, 'the covariance calibration')
         self.calibration = calibration  # applied to the Monte-Carlo covariance; None: the raw second moment
         self._engine: NumpyRollout | None = None
         self._torch_engine: TorchRollout | None = None
@@ -91,7 +91,7 @@ class LearnedPredictor:
         (16 samples or fewer: ``deadline``) use it too and are cheaper than the full one, as the degradation
         needs.
         """
-        _check_dt(self.dt, history.dt, self.name)
+        check_dt(self.dt, history.dt, self.name)
         count = num_samples or self.num_samples
         if len(history.positions) == 0:
             samples = np.zeros((count, 0, horizon, 2)) if count else None
@@ -114,7 +114,7 @@ class LearnedPredictor:
     def predict_mean(self, history: History, horizon: int) -> np.ndarray:
         """Means (P, T, 2) of the noise-free rollout alone: the centre of the Monte-Carlo forecast, at the cost of
         one copy of the scene instead of ``num_samples + 1``."""
-        _check_dt(self.dt, history.dt, self.name)
+        check_dt(self.dt, history.dt, self.name)
         if len(history.positions) == 0:
             return np.zeros((0, horizon, 2))
         past, robot = self._past(history)
@@ -185,7 +185,8 @@ def predictor_from_state(card: dict, state_dict: dict, stochastic: bool = False)
 
 
 def load_predictor(name: str, weights_dir: Path | None = None, dt: float | None = None) -> Predictor:
-    """'cvm', 'mlp', 'gat', 'gat_stochastic' (or 'mlp_stochastic'); weights from ``weights_dir`` or the shipped ones.
+    """'cvm', 'mlp', 'gat', 'gat_stochastic' (or 'mlp_stochastic', 'gat_flow'); weights from ``weights_dir`` or the
+    shipped ones.
 
     Weights are read with ``torch.load(weights_only=True)``; a card whose dt differs from ``dt`` is rejected.
     """
@@ -196,6 +197,10 @@ def load_predictor(name: str, weights_dir: Path | None = None, dt: float | None 
     directory = weights_dir or WEIGHTS_DIR
     card = json.loads((directory / f'{stem}.json').read_text())
     if dt is not None:
-        _check_dt(card['dt'], dt, f'{directory / stem}.pt')
+        check_dt(card['dt'], dt, f'{directory / stem}.pt')
     state_dict = torch.load(directory / f'{stem}.pt', weights_only=True)
+    if model is ModelName.GAT_FLOW:
+        from dynoslam_predictor.flow import flow_predictor_from_state  # flow.py builds on this module
+
+        return flow_predictor_from_state(card, state_dict)
     return predictor_from_state(card, state_dict, stochastic)

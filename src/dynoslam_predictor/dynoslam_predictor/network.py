@@ -94,17 +94,24 @@ class MotionNet(nn.Module):
         weight = weight / weight.sum(dim=0).clamp_min(1e-12)
         return (embedding * weight).sum(dim=1)
 
+    def embedding(self, state: SceneState, pairs: Pairs) -> tuple[Tensor, Frames]:
+        """Every agent's embedding (head_hidden, G, A): the head's hidden layer on [h, c], from which the output
+        layer reads the velocity change; and the ego frames it is expressed in. The flow-matching head
+        (``flow.py``) is conditioned on it."""
+        frames = Frames.of(state.velocities[-1], self.config.features.ego_frame)
+        encoding = mlp(self.history_encoder, own_features(state, frames))
+        if self.config.attention:
+            encoding = torch.cat([encoding, self.context(state, frames, pairs, encoding)])
+        return mlp(self.head, encoding), frames
+
     def forward(self, state: SceneState, pairs: Pairs, noise: Tensor | None = None) -> Tensor:
         """Next world velocity (2, G, A) of every agent; ``pairs`` is ``Pairs.of(state)``.
 
         ``noise`` (2, G, A) standard normal draws perturb the velocity change in the ego frame by the predicted
         std (along, across the heading).
         """
-        frames = Frames.of(state.velocities[-1], self.config.features.ego_frame)
-        encoding = mlp(self.history_encoder, own_features(state, frames))
-        if self.config.attention:
-            encoding = torch.cat([encoding, self.context(state, frames, pairs, encoding)])
-        out = dense(self.out, mlp(self.head, encoding))
+        hidden, frames = self.embedding(state, pairs)
+        out = dense(self.out, hidden)
         change = out[:2]
         if noise is not None:
             change = change + torch.exp(out[NOISE_ROWS].clamp(max=MAX_LOG_NOISE)) * noise
