@@ -53,11 +53,12 @@ PACKAGE_COMMANDS: dict[str, str] = {
     'plot': 'plot',
     'calibrate': 'calibrate',
     'soak': 'soak',
+    'compare': 'compare',
 }
 PACKAGE_COMMAND_HELP = {
     'generate': 'generate the simulated pedestrian dataset (Parquet)',
     'ethucy': 'leave-one-scene-out forecasting on ETH/UCY',
-    'train': 'train the MLP or GAT predictor on a generated dataset (CPU)',
+    'train': 'train the MLP or GAT predictor (or the flow head on the GAT) on a generated dataset (CPU)',
     'card': 'check that a model card reproduces its weights (check), or recompute its metrics (metrics)',
     'report': "regenerate docs/RESULTS.md, docs/figures/*.png and README's results block (about 45 min)",
     'bench predictor': 'forecast latency of every model (stochastic GAT: samples x pedestrians x steps)',
@@ -65,6 +66,7 @@ PACKAGE_COMMAND_HELP = {
     'plot': 'draw a bag: true and estimated agents, forecasts with 2-sigma ellipses, commands (PNG and animation)',
     'calibrate': "fit the stochastic predictor's covariance calibration (model card) and score it on held-out data",
     'soak': 'the node graph at real time for --minutes: episodes, bad input, a predictor and a recorder killed',
+    'compare': 'sampling predictors side by side on the test split: ADE/FDE, best of N, coverage, NLL, energy score',
 }
 
 

@@ -22,7 +22,9 @@ from pathlib import Path
 
 import torch
 
+from dynoslam_common.models import ModelName
 from dynoslam_common.records import to_json
+from dynoslam_predictor.flow import ENCODER_STEM
 from dynoslam_predictor.models import predictor_from_state
 from dynoslam_predictor.provenance import (
     DATA_PLACEHOLDER,
@@ -112,8 +114,9 @@ def _rerun_command(card: dict, args: argparse.Namespace, out: Path) -> tuple[lis
         position = argv.index('--init') + 1
         init = args.init or resolve_repository_path(argv[position])
         argv[position] = str(init)
-        origin = card['data'].get('initialised_from', {})
-        stem = card['model']
+        flow = card['model'] == ModelName.GAT_FLOW  # its --init holds the frozen encoder, the GAT's weights
+        origin = card['data'].get('encoder' if flow else 'initialised_from', {})
+        stem = ENCODER_STEM if flow else card['model']
         if not (init / f'{stem}.pt').is_file():
             raise UsageError(f'no init weights {init / stem}.pt: give their directory with --init')
         actual = weights_sha256(torch.load(init / f'{stem}.pt', weights_only=True))
@@ -190,6 +193,9 @@ def recompute_metrics(path: Path, args: argparse.Namespace, code: GitState) -> d
     from dynoslam_tools.commands.train import data_sha256
 
     card, state = load_card(path)
+    if card['model'] == ModelName.GAT_FLOW:
+        raise UsageError(f'{path}: the metrics of a {ModelName.GAT_FLOW} card are recomputed by re-running it '
+                         '(dynoslam card check), not by dynoslam card metrics')
     predictor = predictor_from_state(card, state)
     with deterministic_torch(card.get('provenance', {}).get('threads', 1)):
         if 'fold' in card['data']:  # dynoslam ethucy --train --save: validated on the fold's val files

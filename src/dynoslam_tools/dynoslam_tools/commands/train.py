@@ -1,4 +1,5 @@
-"""``dynoslam train``: train the MLP or GAT predictor on a generated dataset (CPU), write weights and card."""
+"""``dynoslam train``: train the MLP or GAT predictor, or the flow head on the GAT (``--model gat_flow``), on a
+generated dataset (CPU), write weights and card."""
 
 from __future__ import annotations
 
@@ -9,9 +10,12 @@ from pathlib import Path
 
 import torch
 
+from dynoslam_common.models import ModelName
 from dynoslam_common.parallel import add_engine_arguments, engine_config
 from dynoslam_experiments.dataset import TABLES, episode_path, load_trajectories, split_seeds
 from dynoslam_experiments.estimated import ExtractionConfig, extract
+from dynoslam_predictor.evaluation import Windows
+from dynoslam_predictor.flow import BASES, ENCODER_STEM, FlowConfig, FlowTrainingConfig, save_flow, train_flow
 from dynoslam_predictor.models import WEIGHTS_DIR
 from dynoslam_predictor.provenance import (
     DATA_PLACEHOLDER,
@@ -21,6 +25,7 @@ from dynoslam_predictor.provenance import (
     repository_relative,
     weights_sha256,
 )
+from dynoslam_predictor.scoring import score
 from dynoslam_predictor.training import MODELS, TrainingConfig, card_config, save, test_metrics, train
 from dynoslam_tools.arguments import (
     budget_minutes,
@@ -31,12 +36,14 @@ from dynoslam_tools.arguments import (
     seed_ranges,
 )
 
-HELP = 'train the MLP or GAT predictor on a generated dataset (CPU)'
+HELP = 'train the MLP or GAT predictor (or the flow head on the GAT) on a generated dataset (CPU)'
+FLOW = str(ModelName.GAT_FLOW)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``dynoslam train``."""
-    parser.add_argument('--model', choices=MODELS, required=True)
+    parser.add_argument('--model', choices=(*MODELS, FLOW), required=True,
+                        help=f'{FLOW}: the flow-matching head on the frozen GAT of --init (default: the shipped one)')
     parser.add_argument('--data', type=Path, required=True, help='simulated dataset directory (dynoslam generate)')
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--out', type=Path, default=WEIGHTS_DIR, help='weights directory (default: the shipped one)')
@@ -62,6 +69,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--learning-rate', type=positive_float, help='default: the configuration\'s (or the init card\'s)'
     )
+    parser.add_argument('--euler-steps', type=positive_int, default=FlowConfig.euler_steps,
+                        help=f'{FLOW}: Euler steps of a sample')
+    parser.add_argument('--base', choices=BASES, default=FlowConfig.base,
+                        help=f"{FLOW}: the trajectory the flow's residual is taken from")
+    parser.add_argument('--train-windows', type=positive_int, default=FlowTrainingConfig.train_windows,
+                        help=f'{FLOW}: training windows (evenly spread) run through the encoder')
     parser.add_argument('--workers', type=positive_int, default=1, help='processes estimating histories (default 1)')
     add_engine_arguments(parser)
     parser.add_argument('--threads', type=positive_int, default=1, help='torch threads (default 1)')
@@ -87,6 +100,11 @@ def command_line(args: argparse.Namespace) -> list[str]:
         argv += ['--init', repository_relative(args.init)]
     if args.learning_rate is not None:
         argv += ['--learning-rate', repr(args.learning_rate)]
+    if args.model == FLOW:
+        if args.init is None:
+            argv += ['--init', repository_relative(WEIGHTS_DIR)]
+        argv += ['--euler-steps', str(args.euler_steps), '--base', args.base]
+        argv += ['--train-windows', str(args.train_windows)]
     return [*argv, '--threads', str(args.threads)]
 
 
@@ -103,7 +121,7 @@ def run(args: argparse.Namespace) -> dict:
     Everything (training and test metrics) runs on ``--threads`` torch threads with deterministic algorithms.
     """
     with deterministic_torch(args.threads):
-        return _train_and_test(args)
+        return _train_flow(args) if args.model == FLOW else _train_and_test(args)
 
 
 def _train_and_test(args: argparse.Namespace) -> dict:
@@ -160,4 +178,59 @@ def _train_and_test(args: argparse.Namespace) -> dict:
         'data_sha256': data_sha256(args.data, seeds + test_seeds),
     }
     save(predictor, card, args.out, args.model)
+    return card
+
+
+def _train_flow(args: argparse.Namespace) -> dict:
+    """``--model gat_flow``: the flow head on the frozen GAT of ``--init``; test scores through the protocol."""
+    engine = engine_config(args)
+    init = args.init or WEIGHTS_DIR
+    encoder_card = json.loads((init / f'{ENCODER_STEM}.json').read_text())
+    encoder_state = torch.load(init / f'{ENCODER_STEM}.pt', weights_only=True)
+    seeds = generated_seeds(args.data, 'train', args.limit)
+    split = len(seeds) - max(1, round(args.val_fraction * len(seeds)))
+    flow_config = FlowConfig(euler_steps=args.euler_steps, base=args.base)
+    config = FlowTrainingConfig(
+        train_windows=args.train_windows,
+        max_minutes=args.max_minutes,
+        max_steps=args.max_steps,
+        learning_rate=args.learning_rate or FlowTrainingConfig.learning_rate,
+    )
+    history, horizon = encoder_card['network']['features']['history'], flow_config.horizon
+    extraction = ExtractionConfig(history, horizon)
+    if args.histories == 'estimated':
+        train_data, val_data = (extract(args.data, part, extraction, args.workers, engine)
+                                for part in (seeds[:split], seeds[split:]))
+    else:
+        scenes = load_trajectories(args.data, 'train', args.limit)
+        train_data, val_data = Windows(scenes[:split], history, horizon), Windows(scenes[split:], history, horizon)
+    predictor, card = train_flow(train_data, val_data, args.seed, encoder_card, encoder_state, config, flow_config,
+                                 not args.no_progress, args.threads)
+    card['data'] |= {
+        'directory': str(args.data),
+        'histories': args.histories,
+        'train_seeds': seed_ranges(seeds[:split]),
+        'val_seeds': seed_ranges(seeds[split:]),
+        'encoder': {
+            'card': repository_relative(init / f'{ENCODER_STEM}.json'),
+            'commit': encoder_card.get('provenance', {}).get('commit', encoder_card.get('commit')),
+            'dirty': encoder_card.get('provenance', {}).get('dirty'),
+            'weights_sha256': weights_sha256(encoder_state),
+        },
+    }
+    test_seeds = generated_seeds(args.data, 'test') if args.test_windows else []
+    if args.test_windows:
+        card['data']['test_seeds'] = seed_ranges(test_seeds)
+        sets = {'test': Windows(load_trajectories(args.data, 'test'), history, horizon)}
+        if args.histories == 'estimated':
+            sets['test_estimated'] = extract(args.data, test_seeds, extraction, args.workers, engine)
+        for name, windows in sets.items():
+            result = score(predictor, windows, windows.spread(args.test_windows), config.metric_times,
+                           flow_config.num_samples, args.seed)
+            card['metrics'][name] = result.to_dict()
+    card['provenance'] |= {
+        **commands(command_line(args), card['log']['steps'], '--max-minutes', f'{FLOW}.json'),
+        'data_sha256': data_sha256(args.data, seeds + test_seeds),
+    }
+    save_flow(predictor, card, args.out)
     return card
