@@ -252,3 +252,43 @@ def test_scores_and_verdicts() -> None:
     step = result.steps['0.6s']
     met = calibrated(step)
     assert met == {k: abs(step.coverage[k] - {1: 0.3935, 2: 0.8647, 3: 0.9889}[k]) <= 0.03 for k in (1, 2, 3)}
+
+
+def test_the_forecast_service_serves_gat_flow_by_name(tmp_path) -> None:
+    """``make_predictor('gat_flow', DIR)`` as the predictor node builds it; the service forecasts with it, with
+    sampled covariances, and its mean-only path (a node short of time) gives the same centre."""
+    from dynoslam_predictor.service import ForecastService, ServiceConfig, make_predictor
+
+    model = predictor()
+    config, _ = encoder()
+    save_flow(model, {'dt': DT, 'network': config.to_dict(), 'flow': model.net.config.to_dict(),
+                      'num_samples': model.num_samples, 'model': 'gat_flow'}, tmp_path)
+    service = ForecastService(make_predictor('gat_flow', tmp_path, DT), ServiceConfig(horizon=HORIZON, num_samples=8))
+    assert service.stochastic
+    assert {m for m in ModelName if m.stochastic} == {'mlp_stochastic', 'gat_stochastic', 'gat_flow'}
+    past = history()
+    used, forecasts, warnings = service.forecast(list(range(4)), past)
+    assert used == 'gat_flow' and not warnings and len(forecasts) == 4
+    assert all(np.linalg.eigvalsh(f.covariances).min() > 0 for f in forecasts)
+    _, mean_only, _ = service.forecast(list(range(4)), past, mean_only=True)
+    np.testing.assert_allclose(mean_only[1].means, forecasts[1].means)
+
+
+def test_the_comparison_page_counts_the_better_rows() -> None:
+    from dynoslam_predictor.scoring import SampleScores, StepResult
+    from dynoslam_tools.commands.compare import ROWS, calibration_lines, table
+
+    def result(name: str, ade: float, coverage: dict[int, float]) -> SampleScores:
+        step = StepResult(10, 0.5, coverage, 1.0, 0.3)
+        return SampleScores(name, 5, 10, 20, ade, 1.0, 0.2, 0.4, ade, {'1.0s': step, '2.0s': step})
+
+    first = result('gat_stochastic', 0.30, {1: 0.55, 2: 0.88, 3: 0.97})
+    second = result('gat_flow', 0.25, {1: 0.40, 2: 0.80, 3: 0.99})
+    rows, wins = table([first, second])
+    assert len(rows) == len(ROWS) + 3
+    assert rows[2].endswith('| `gat_flow` |')  # ADE 0.25 < 0.30
+    # per time: ADE aside, the flow wins 1 sigma and 3 sigma (closer to 39.3 / 98.9 %), the GAT 2 sigma (88 vs 80);
+    # FDE, best of N, RMSE, NLL and energy are equal (ties)
+    assert wins == {'gat_stochastic': 2, 'gat_flow': 1 + 2 * 2}
+    lines = calibration_lines([first, second])
+    assert 'met (88.0 %)' in lines[2] and 'not met (55.0 %)' in lines[2] and 'met (40.0 %)' in lines[4]

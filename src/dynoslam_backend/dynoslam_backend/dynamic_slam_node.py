@@ -61,6 +61,8 @@ MAX_BUFFERED = 100  # odometry and sweeps waiting to be paired
 CHECK_PERIOD_S = 0.05  # wall-clock period of the odometry-timeout and start-up checks
 WARN_PERIOD_S = 2.0
 
+STOCHASTIC_MODELS = frozenset(str(model) for model in ModelName if model.stochastic)
+"""Model names (``PredictionArray.model``) whose covariances are sampled, so the velocity prior uses them."""
 PREDICTION_MODEL = 'cvm'
 
 
@@ -105,7 +107,7 @@ def priors_from_response(
     ids = [int(p.id) for p in answered]
     last_two = tracks.positions[[rows[i] for i in ids], -2:]
     means = np.array([(p.mean[0].x, p.mean[0].y) for p in answered])
-    stochastic = response.predictions.model in (ModelName.GAT_STOCHASTIC, ModelName.MLP_STOCHASTIC)
+    stochastic = response.predictions.model in STOCHASTIC_MODELS  # their covariances come from samples
     covariances = np.array([np.reshape(p.covariance[:4], (2, 2)) for p in answered]) if stochastic else None
     return velocity_priors(ids, last_two, means, covariances, dt, config)
 
