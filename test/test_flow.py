@@ -221,6 +221,8 @@ def test_train_save_and_load_predictor_round_trip(tmp_path) -> None:
     assert json.loads((tmp_path / 'gat_flow.json').read_text())['flow']['horizon'] == HORIZON
     loaded = load_predictor('gat_flow', tmp_path, dt=DT)
     assert isinstance(loaded, FlowPredictor)
+    assert loaded.temperature == trained.temperature == card['flow']['temperature']  # fitted, then stored
+    assert f"{card['flow']['temperature']:.4f}" in card['log']['temperatures_tried']
     first, second = (p.predict(history(), HORIZON, num_samples=6, seed=5) for p in (trained, loaded))
     np.testing.assert_array_equal(first.samples, second.samples)
     np.testing.assert_array_equal(first.means, second.means)
@@ -292,3 +294,22 @@ def test_the_comparison_page_counts_the_better_rows() -> None:
     assert wins == {'gat_stochastic': 2, 'gat_flow': 1 + 2 * 2}
     lines = calibration_lines([first, second])
     assert 'met (88.0 %)' in lines[2] and 'not met (55.0 %)' in lines[2] and 'met (40.0 %)' in lines[4]
+
+
+def test_the_temperature_scales_the_prior_and_is_fitted_from_the_grid() -> None:
+    """With a zero field the samples are the decoded prior draws: temperature 2 gives 4x the covariance; the fit
+    returns a tried power of 2 and leaves the predictor's own temperature as it was."""
+    from dynoslam_predictor.flow import TEMPERATURE_EXPONENTS, calibrate_temperature
+
+    model = predictor()
+    model.net.velocity = lambda x, t, c: torch.zeros_like(x)
+    one = model.predict(history(), HORIZON, num_samples=8, seed=4)
+    model.temperature = 2.0
+    two = model.predict(history(), HORIZON, num_samples=8, seed=4)
+    np.testing.assert_allclose(two.covariances, 4.0 * one.covariances, rtol=1e-4, atol=1e-10)
+    np.testing.assert_array_equal(two.means, one.means)
+    model.temperature = 1.0
+    windows = Windows(scenes(2), 5, HORIZON)
+    best, tried = calibrate_temperature(model, windows, windows.spread(8), (0.3, 0.6), seed=0)
+    assert model.temperature == 1.0 and best in tried and len(tried) == len(TEMPERATURE_EXPONENTS) + 4
+    assert tried[best] == min(tried.values())

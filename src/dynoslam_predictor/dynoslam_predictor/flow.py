@@ -31,7 +31,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -73,11 +73,13 @@ class FlowConfig:
     base: str = 'gat'  # the residual's base trajectory: the GAT's noise-free rollout, or constant velocity
     euler_steps: int = 3  # Euler steps of a sample (from t = 0 to 1)
     num_samples: int = 20  # samples of a forecast when none are asked for (as the stochastic GAT)
+    temperature: float = 1.0  # x0 ~ N(0, temperature^2 I); fitted on validation windows (``calibrate_temperature``)
 
     def __post_init__(self) -> None:
         if self.base not in BASES:
             raise ValueError(f"base must be one of {BASES}, not '{self.base}'")
-        if min(self.horizon, self.hidden, self.layers, self.euler_steps) < 1 or self.time_frequencies < 0:
+        if (min(self.horizon, self.hidden, self.layers, self.euler_steps) < 1 or self.time_frequencies < 0
+                or not self.temperature > 0):
             raise ValueError(f'invalid flow configuration {self}')
 
     @property
@@ -203,6 +205,7 @@ class FlowPredictor:
         self.dt = dt
         self.num_samples = net.config.num_samples if num_samples is None else num_samples
         self.euler_steps = euler_steps or net.config.euler_steps
+        self.temperature = net.config.temperature
         self.gat = GatPredictor(net.encoder, dt)  # the base rollout, in the GAT's fast numpy engine
 
     def _conditioned(self, history: History) -> Conditioned:
@@ -229,7 +232,7 @@ class FlowPredictor:
             if count == 0:
                 return ForecastBatch(center, np.zeros((*center.shape, 2)), None)
             generator = torch.Generator().manual_seed(seed)
-            x0 = torch.randn((count, agents, self.net.config.size), generator=generator)
+            x0 = self.temperature * torch.randn((count, agents, self.net.config.size), generator=generator)
             condition = conditioned.condition.repeat(count, 1)
             x1 = integrate(self.net.velocity, x0.flatten(0, 1), condition, self.euler_steps)
             x1 = x1.unflatten(0, (count, agents))
@@ -257,6 +260,42 @@ class FlowTrainingConfig:
     eval_every: int = 500  # optimiser steps between validations
     patience: int = 6  # validations without improvement before stopping (learning rate halved after 2)
     metric_times: tuple[float, ...] = (1.0, 2.0)  # [s]
+    calibrate: bool = True  # fit the temperature on validation windows (as the stochastic GAT's noise scale)
+    calibration_windows: int = 400  # validation windows (evenly spread) the temperature is fitted on
+
+
+TEMPERATURE_EXPONENTS = (-1.0, -0.5, 0.0, 0.5, 1.0, 1.5)  # temperatures 2^e tried first, then refined twice
+
+
+def calibrate_temperature(predictor: FlowPredictor, val: WindowSource, rows: np.ndarray, times: tuple[float, ...],
+                          seed: int) -> tuple[float, dict[float, float]]:
+    """The temperature whose 2-sigma coverage at ``times`` is closest (squared error) to the Gaussian's 86.5 %,
+    as the stochastic GAT's noise scale is fitted (``training.Trainer.calibrate``): powers of 2, the step halved
+    twice around the best. Returns it and every temperature tried with its error.
+
+    Why: few Euler steps of a flow-matching field pull the samples towards the mean (the learnt flow is not
+    straight where the future is multimodal), so its spread is too narrow at K = 1-4 (measured: docs/results/
+    flow_vs_gat.md, Euler-step table); one global factor on the prior widens it again.
+    """
+    target = 1.0 - math.exp(-2.0)
+    default = predictor.temperature
+
+    def error(exponent: float) -> float:
+        predictor.temperature = 2.0**exponent
+        result = score(predictor, val, rows, times, predictor.net.config.num_samples, seed)
+        return sum((step.coverage[2] - target) ** 2 for step in result.steps.values())
+
+    try:
+        errors = {exponent: error(exponent) for exponent in TEMPERATURE_EXPONENTS}
+        step = TEMPERATURE_EXPONENTS[1] - TEMPERATURE_EXPONENTS[0]
+        for _ in range(2):
+            step /= 2
+            best = min(errors, key=errors.get)
+            errors |= {exponent: error(exponent) for exponent in (best - step, best + step)}
+    finally:
+        predictor.temperature = default
+    best = min(errors, key=errors.get)
+    return 2.0**best, {2.0**exponent: value for exponent, value in sorted(errors.items())}
 
 
 @dataclass(frozen=True)
@@ -420,6 +459,14 @@ def train_flow(
         fit_standardisation(net, train_targets)
         precompute_s = time.monotonic() - start
         log = FlowTrainer(net, train_targets, val_targets, seed, config).fit(progress)
+        if config.calibrate:
+            calibration_rows = val_rows[np.unique(np.linspace(0, len(val_rows) - 1,
+                                                              config.calibration_windows).astype(int))]
+            temperature, tried = calibrate_temperature(FlowPredictor(net, train.dt), val, calibration_rows,
+                                                       config.metric_times, seed)
+            log['temperatures_tried'] = {f'{key:.4f}': value for key, value in tried.items()}
+            flow_config = replace(flow_config, temperature=temperature)
+            net.config = flow_config
         predictor = FlowPredictor(net, train.dt)
         validation = score(predictor, val, val_rows, config.metric_times, flow_config.num_samples, seed)
     state = net.state_dict()

@@ -47,6 +47,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--seed', type=int, default=0, help='window row r is forecast with seed + r')
     parser.add_argument('--threads', type=positive_int, default=1, help='torch threads (default 1)')
     parser.add_argument('--workers', type=positive_int, default=1, help='processes estimating histories if not cached')
+    parser.add_argument('--euler-steps', type=positive_int, nargs='*', default=[],
+                        help="also score gat_flow with these Euler step counts (its card's count in the main table)")
+    parser.add_argument('--variant-histories', choices=HISTORIES, default='estimated',
+                        help='the history set the Euler-step variants are scored on')
     parser.add_argument('--write', dest='page', type=Path, metavar='FILE.md', help='write the comparison page')
     parser.add_argument('--json', action='store_true')
 
@@ -146,6 +150,7 @@ def run(args: argparse.Namespace) -> dict:
             for model, predictor in predictors.items():
                 print(f'[dynoslam compare] {model} on {len(rows)} {name}-history windows', file=sys.stderr, flush=True)
                 results[name].append(score(predictor, windows, rows, TIMES, args.samples, args.seed, str(model)))
+        variants = _euler_variants(args, predictors, sets)
     load_after = os.getloadavg()[0]
     summary = {
         'models': [str(m) for m in args.models],
@@ -154,16 +159,58 @@ def run(args: argparse.Namespace) -> dict:
         'dirty': code.dirty,
         'load_average_1min': [load_before, load_after],
         'results': {name: [r.to_dict() for r in rs] for name, rs in results.items()},
+        'flow_variants': {setting: r.to_dict() for setting, r in variants.items()},
     }
     if args.page is not None:
         args.page.parent.mkdir(parents=True, exist_ok=True)
-        args.page.write_text(page(args, results, summary))
+        args.page.write_text(page(args, results, summary, variants))
     if not args.json:
         summary['results'] = {name: '\n'.join(table(rs)[0]) for name, rs in results.items()}
     return summary
 
 
-def page(args: argparse.Namespace, results: dict[str, list[SampleScores]], summary: dict) -> str:
+def _euler_variants(args: argparse.Namespace, predictors: dict, sets: dict) -> dict[str, SampleScores]:
+    """gat_flow's scores with each ``--euler-steps`` count (at its card's temperature) and with its card's count at
+    temperature 1 (uncalibrated), on the ``--variant-histories`` windows."""
+    flow = predictors.get(ModelName.GAT_FLOW)
+    if flow is None or args.variant_histories not in sets:
+        return {}
+    windows, default, out = sets[args.variant_histories], (flow.euler_steps, flow.temperature), {}
+    rows = windows.spread(args.windows)
+    settings = [(steps, default[1]) for steps in args.euler_steps]
+    if default[1] != 1.0:
+        settings.append((default[0], 1.0))
+    try:
+        for steps, temperature in settings:
+            label = f'K = {steps}, temperature {temperature:.3f}'
+            print(f'[dynoslam compare] gat_flow with {label}', file=sys.stderr, flush=True)
+            flow.euler_steps, flow.temperature = steps, temperature
+            out[label] = score(flow, windows, rows, TIMES, args.samples, args.seed, f'gat_flow, {label}')
+    finally:
+        flow.euler_steps, flow.temperature = default
+    return out
+
+
+def flow_setting(args: argparse.Namespace) -> str:
+    """The card's Euler steps and temperature of gat_flow, as text."""
+    flow = _card(ModelName.GAT_FLOW, args.weights)['flow']
+    return f'{flow["euler_steps"]}, temperature {flow.get("temperature", 1.0):.3f}'
+
+
+def variant_lines(variants: dict[str, SampleScores], label: str = '2.0s') -> list[str]:
+    """One row per sampling setting: the sample-based scores (the centre does not depend on it)."""
+    lines = [f'| sampling | best-of-N ADE [m] | best-of-N FDE [m] | 1{SIGMA} / 2{SIGMA} / 3{SIGMA} coverage at '
+             f'{label} | NLL at {label} [nats] | energy score at {label} [m] |', '|---|---|---|---|---|---|']
+    for setting, result in variants.items():
+        step = result.steps[label]
+        coverage = ' / '.join(f'{100 * step.coverage[k]:.1f} %' for k in LEVELS)
+        lines.append(f'| {setting} | {result.best_ade:.4f} | {result.best_fde:.4f} | {coverage} | {step.nll:.4f} | '
+                     f'{step.energy:.4f} |')
+    return lines
+
+
+def page(args: argparse.Namespace, results: dict[str, list[SampleScores]], summary: dict,
+         variants: dict[str, SampleScores] | None = None) -> str:
     """The comparison as a Markdown page."""
     command = ' '.join(['dynoslam', *sys.argv[1:]]) if sys.argv[1:2] == ['compare'] else 'dynoslam compare'
     before, after = summary['load_average_1min']
@@ -199,4 +246,8 @@ def page(args: argparse.Namespace, results: dict[str, list[SampleScores]], summa
             lines += [f'Rows won: `{first}` {wins[first]}, `{second}` {wins[second]} of {len(ROWS)}.', '']
         lines += ['Calibration (the project\'s goal: every level within '
                   f'±{100 * TOLERANCE:.0f} points of the Gaussian\'s share):', '', *calibration_lines(rs), '']
+    if variants:
+        lines += [f'## Sampling settings of `gat_flow` ({args.variant_histories} histories, same windows and seeds)',
+                  '', f'The main tables use the card\'s Euler steps and temperature: K = {flow_setting(args)}.', '',
+                  *variant_lines(variants), '']
     return '\n'.join(lines)
