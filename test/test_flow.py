@@ -313,3 +313,19 @@ def test_the_temperature_scales_the_prior_and_is_fitted_from_the_grid() -> None:
     best, tried = calibrate_temperature(model, windows, windows.spread(8), (0.3, 0.6), seed=0)
     assert model.temperature == 1.0 and best in tried and len(tried) == len(TEMPERATURE_EXPONENTS) + 4
     assert tried[best] == min(tried.values())
+
+
+def test_the_predictor_s_numpy_base_rollout_matches_the_training_one() -> None:
+    """Training rolls the base out with ``network.rollout`` (torch), the predictor with the GAT's numpy engine: the
+    same trajectory to float precision, so the residuals mean the same at training and at inference."""
+    from dynoslam_predictor.features import state_from_positions
+    from dynoslam_predictor.models import history_past
+
+    model, past = predictor(base='gat'), history(6)
+    with torch.inference_mode():
+        served = model._conditioned(past)
+        state = state_from_positions(history_past(past, 5)[None], past.robot[None, -2:], DT)
+        trained = model.net.condition(state, DT)
+    assert torch.abs(served.base).max() > 0.1  # a moving base, not zeros
+    np.testing.assert_allclose(served.base.numpy(), trained.base.numpy(), atol=1e-5)
+    np.testing.assert_array_equal(served.condition.numpy(), trained.condition.numpy())

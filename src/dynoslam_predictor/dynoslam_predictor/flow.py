@@ -256,7 +256,7 @@ class FlowTrainingConfig:
     batch_size: int = 512  # agents per optimiser step
     learning_rate: float = 1e-3
     max_steps: int = 100_000
-    max_minutes: float | None = 9.0  # wall-time budget of the field's optimisation; None: none
+    max_minutes: float | None = 7.0  # wall-time budget of the field's optimisation; None: none
     eval_every: int = 500  # optimiser steps between validations
     patience: int = 6  # validations without improvement before stopping (learning rate halved after 2)
     metric_times: tuple[float, ...] = (1.0, 2.0)  # [s]

@@ -38,6 +38,16 @@ from dynoslam_tools.arguments import (
 
 HELP = 'train the MLP or GAT predictor (or the flow head on the GAT) on a generated dataset (CPU)'
 FLOW = str(ModelName.GAT_FLOW)
+MODEL_DEFAULT = object()  # --max-minutes / --max-steps not given: the model's configuration's value (not a string:
+# argparse would parse a string default with the option's type)
+
+
+def resolve_defaults(args: argparse.Namespace) -> None:
+    """Replace ``MODEL_DEFAULT`` budgets by the model's: ``TrainingConfig`` or (``gat_flow``) ``FlowTrainingConfig``."""
+    config = FlowTrainingConfig if args.model == FLOW else TrainingConfig
+    for name in ('max_minutes', 'max_steps'):
+        if getattr(args, name) is MODEL_DEFAULT:
+            setattr(args, name, getattr(config, name))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,10 +65,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--max-minutes',
         type=budget_minutes,
-        default=TrainingConfig.max_minutes,
-        help="wall-clock budget of the mean's training, or 'off' (a card's reproduce command: steps pinned, no budget)",
+        default=MODEL_DEFAULT,
+        help="wall-clock budget of the mean's training, or 'off' (a card's reproduce command: steps pinned, no "
+        f'budget); default {TrainingConfig.max_minutes:g} ({FLOW}: {FlowTrainingConfig.max_minutes:g})',
     )
-    parser.add_argument('--max-steps', type=positive_int, default=TrainingConfig.max_steps)
+    parser.add_argument('--max-steps', type=positive_int, default=MODEL_DEFAULT,
+                        help=f'default {TrainingConfig.max_steps} ({FLOW}: {FlowTrainingConfig.max_steps})')
     parser.add_argument(
         '--histories',
         choices=('true', 'estimated'),
@@ -120,6 +132,7 @@ def run(args: argparse.Namespace) -> dict:
 
     Everything (training and test metrics) runs on ``--threads`` torch threads with deterministic algorithms.
     """
+    resolve_defaults(args)
     with deterministic_torch(args.threads):
         return _train_flow(args) if args.model == FLOW else _train_and_test(args)
 
