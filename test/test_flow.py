@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import argparse
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -329,3 +331,27 @@ def test_the_predictor_s_numpy_base_rollout_matches_the_training_one() -> None:
     assert torch.abs(served.base).max() > 0.1  # a moving base, not zeros
     np.testing.assert_allclose(served.base.numpy(), trained.base.numpy(), atol=1e-5)
     np.testing.assert_array_equal(served.condition.numpy(), trained.condition.numpy())
+
+
+def test_card_check_re_runs_a_flow_card_from_its_encoder_init(tmp_path) -> None:
+    """``dynoslam card check``'s command for a gat_flow card: ``--init`` holds the encoder (gat.pt), whose hash
+    is compared with the card's ``data.encoder``; ``card metrics`` refuses the card."""
+    from dynoslam_predictor.provenance import weights_sha256
+    from dynoslam_tools.commands.card import _rerun_command, recompute_metrics
+    from dynoslam_tools.overrides import UsageError
+
+    config, state = encoder()
+    torch.save(state, tmp_path / 'gat.pt')
+    card = {'model': 'gat_flow', 'data': {'encoder': {'weights_sha256': weights_sha256(state)}},
+            'provenance': {'reproduce': ['train', '--model', 'gat_flow', '--data', '{data}', '--init', 'somewhere']}}
+    args = argparse.Namespace(data=Path('/data'), init=tmp_path)
+    argv, notes = _rerun_command(card, args, tmp_path / 'out')
+    assert argv[:6] == ['train', '--model', 'gat_flow', '--data', '/data', '--init'] and argv[6] == str(tmp_path)
+    assert argv[-3:] == ['--out', str(tmp_path / 'out'), '--no-progress'] and notes == []
+    card['data']['encoder']['weights_sha256'] = 'another'
+    assert _rerun_command(card, args, tmp_path / 'out')[1]  # a note: not the encoder the card was trained on
+    model = predictor()
+    save_flow(model, {**card, 'dt': DT, 'network': config.to_dict(), 'flow': model.net.config.to_dict(),
+                      'num_samples': 8, 'metrics': {}}, tmp_path)
+    with pytest.raises(UsageError, match='card check'):
+        recompute_metrics(tmp_path / 'gat_flow.json', argparse.Namespace(data=Path('/data')), None)
