@@ -140,7 +140,8 @@ class FlowNet(nn.Module):
         """Condition and base trajectory of every agent of ``state``, rows group-major (G * A).
 
         ``base_positions`` (G * A, T, 2): the GAT's noise-free rollout when the caller has it (the predictor gets
-        it from the GAT's numpy engine, 4x faster than ``network.rollout`` for one scene); None: rolled out here.
+        it from the numpy engine of the GAT's deterministic forecast, made for one scene); None: rolled out here
+        with ``network.rollout`` (training: many windows in one batch).
         """
         pairs = Pairs.of(state)
         hidden, frames = self.encoder.embedding(state, pairs)  # (C, G, A)
@@ -226,9 +227,7 @@ class FlowPredictor:
             return ForecastBatch(np.zeros((0, horizon, 2)), np.zeros((0, horizon, 2, 2)), samples)
         with torch.inference_mode():
             conditioned = self._conditioned(history)
-            zeros = torch.zeros(agents, self.net.config.size)
-            center = extend(self.net.decode(self.net.velocity(zeros, zeros[:, 0], conditioned.condition),
-                                            conditioned), horizon).double().numpy()
+            center = self._center(conditioned, horizon)
             if count == 0:
                 return ForecastBatch(center, np.zeros((*center.shape, 2)), None)
             generator = torch.Generator().manual_seed(seed)
@@ -239,9 +238,19 @@ class FlowPredictor:
             samples = extend(self.net.decode(x1, conditioned), horizon).double().numpy()
         return forecast_from_samples(samples, center)
 
+    def _center(self, conditioned: Conditioned, horizon: int) -> np.ndarray:
+        """The conditional mean (P, horizon, 2): one Euler step from x0 = 0."""
+        zeros = torch.zeros(len(conditioned.now), self.net.config.size)
+        mean = self.net.decode(self.net.velocity(zeros, zeros[:, 0], conditioned.condition), conditioned)
+        return extend(mean, horizon).double().numpy()
+
     def predict_mean(self, history: History, horizon: int) -> np.ndarray:
-        """Means (P, T, 2) alone (the centre of the sampled forecast)."""
-        return self.predict(history, horizon, num_samples=0).means
+        """Means (P, T, 2) alone (the centre of the sampled forecast, without the samples)."""
+        check_dt(self.dt, history.dt, self.name)
+        if len(history.positions) == 0:
+            return np.zeros((0, horizon, 2))
+        with torch.inference_mode():
+            return self._center(self._conditioned(history), horizon)
 
 
 # --- training ---------------------------------------------------------------------------------------------
