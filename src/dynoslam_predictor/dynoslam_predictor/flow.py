@@ -18,9 +18,11 @@ there is no attention feedback through which the noise could shift it).
 
 Why the encoder is frozen (the shipped GAT's weights): the condition and the base rollout are then computed
 once per training window, before training, and the field trains on those arrays alone (no rollout in the loop):
-measured on this 2-core machine (1 thread, niced, a graph evaluation beside it), the GAT's 20-step rollout of
-2,000 windows takes 1.5 s, while the field's optimiser step on 512 agents takes milliseconds. A joint training
-would roll the GAT out with gradients at every step and reach a few thousand steps in the same 15 minutes.
+measured on this 2-core machine (1 thread, nice 19, load average 1.5-1.9 from a graph evaluation beside it),
+the GAT's 20-step rollout of 2,000 windows takes 1.5 s, while the field (3 x 256) makes about 48 optimiser steps
+of 512 agents per second (1,034 steps in 21.7 s), some 20,000 in a 7-minute budget. A joint training would roll
+the GAT out with gradients at every step, which is what keeps the GAT's own training at a few thousand steps in
+such a budget.
 """
 
 from __future__ import annotations
