@@ -38,8 +38,17 @@ from dynoslam_tools.arguments import (
 
 HELP = 'train the MLP or GAT predictor (or the flow head on the GAT) on a generated dataset (CPU)'
 FLOW = str(ModelName.GAT_FLOW)
-MODEL_DEFAULT = object()  # --max-minutes / --max-steps not given: the model's configuration's value (not a string:
-# argparse would parse a string default with the option's type)
+
+
+class _ModelDefault:
+    """The default of --max-minutes / --max-steps: the model's configuration's value (``resolve_defaults``). Not a
+    string: argparse would parse a string default with the option's type."""
+
+    def __repr__(self) -> str:
+        return 'model default'
+
+
+MODEL_DEFAULT = _ModelDefault()
 
 
 def resolve_defaults(args: argparse.Namespace) -> None:
