@@ -27,7 +27,6 @@ such a budget.
 
 from __future__ import annotations
 
-import copy
 import json
 import math
 import sys
@@ -55,6 +54,7 @@ from dynoslam_predictor.provenance import (
     weights_sha256,
 )
 from dynoslam_predictor.scoring import score
+from dynoslam_predictor.training import EarlyStopping
 
 BASES = ('gat', 'cvm')
 MIN_SCALE = 1e-3  # [m] floor of the residual's per-number std (the first steps of a GAT base barely vary)
@@ -371,7 +371,7 @@ class FlowTrainer:
         config, net = self.config, self.net
         parameters = list(net.field.parameters())
         optimiser = torch.optim.Adam(parameters, lr=config.learning_rate)
-        best, best_state, best_step, stale, losses = np.inf, copy.deepcopy(net.field.state_dict()), 0, 0, []
+        stopping, losses = EarlyStopping(net.field, optimiser, config.patience), []
         deadline = np.inf if config.max_minutes is None else time.monotonic() + 60.0 * config.max_minutes
         stopped_by, step = 'max_steps', 0
         bar = tqdm(total=config.max_steps, desc='train gat_flow', file=sys.stderr, disable=not progress,
@@ -391,24 +391,18 @@ class FlowTrainer:
             if step % config.eval_every and step < config.max_steps and time.monotonic() < deadline:
                 continue
             score = self.validation_loss()
-            if score < best:
-                best, best_state, best_step, stale = score, copy.deepcopy(net.field.state_dict()), step, 0
-            else:
-                stale += 1
-                if stale % 2 == 0:
-                    for group in optimiser.param_groups:
-                        group['lr'] /= 2
+            patience_out = stopping.check(score, step)
             bar.set_postfix(loss=f'{np.mean(losses[-config.eval_every :]):.4f}', val=f'{score:.4f}')
-            if stale >= config.patience or time.monotonic() >= deadline:
-                stopped_by = 'patience' if stale >= config.patience else 'time_budget'
+            if patience_out or time.monotonic() >= deadline:
+                stopped_by = 'patience' if patience_out else 'time_budget'
                 break
         bar.close()
-        net.field.load_state_dict(best_state)
+        stopping.restore()
         return {
             'steps': step,
-            'best_step': best_step,
+            'best_step': stopping.best_step,
             'stopped_by': stopped_by,
-            'best_val_loss': float(best),
+            'best_val_loss': float(stopping.best),
             'first_train_loss': float(np.mean(losses[:10])) if losses else None,
             'final_train_loss': float(np.mean(losses[-10:])) if losses else None,
         }

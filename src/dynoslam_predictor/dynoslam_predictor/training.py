@@ -119,6 +119,33 @@ def gaussian_nll(net: MotionNet, batch: Batch, samples: int, generator: torch.Ge
     return (0.5 * (torch.log(det) + quadratic))[known].mean()
 
 
+class EarlyStopping:
+    """Validation-based early stopping: the best state, and the learning rate halved every second stale check.
+
+    One rule for every trained network (the GAT/MLP mean and the flow head): ``check`` after each validation.
+    """
+
+    def __init__(self, module: torch.nn.Module, optimiser: torch.optim.Optimizer, patience: int) -> None:
+        self.module, self.optimiser, self.patience = module, optimiser, patience
+        self.best, self.best_state, self.best_step, self.stale = np.inf, copy.deepcopy(module.state_dict()), 0, 0
+
+    def check(self, score: float, step: int) -> bool:
+        """Record the validation ``score`` of ``step``; True once ``patience`` checks in a row did not improve."""
+        if score < self.best:
+            self.best, self.best_step, self.stale = score, step, 0
+            self.best_state = copy.deepcopy(self.module.state_dict())
+        else:
+            self.stale += 1
+            if self.stale % 2 == 0:
+                for group in self.optimiser.param_groups:
+                    group['lr'] /= 2
+        return self.stale >= self.patience
+
+    def restore(self) -> None:
+        """Load the best state back into the module."""
+        self.module.load_state_dict(self.best_state)
+
+
 class Trainer:
     """One training run: the network, the data windows, the random streams and the progress bar."""
 
@@ -165,7 +192,7 @@ class Trainer:
         """
         config = self.config
         optimiser = torch.optim.Adam(self.net.parameters(), lr=config.learning_rate)
-        best, best_state, best_step, stale, losses = np.inf, copy.deepcopy(self.net.state_dict()), 0, 0, []
+        stopping, losses = EarlyStopping(self.net, optimiser, config.patience), []
         deadline = np.inf if config.max_minutes is None else time.monotonic() + 60.0 * config.max_minutes
         stopped_by = 'max_steps'
         bar = tqdm(total=config.max_steps, desc=f'train {self.model}', file=sys.stderr, disable=not self.progress)
@@ -180,24 +207,18 @@ class Trainer:
             if step % config.eval_every and step < config.max_steps and time.monotonic() < deadline:
                 continue
             score = self._validate()
-            if score < best:
-                best, best_state, best_step, stale = score, copy.deepcopy(self.net.state_dict()), step, 0
-            else:
-                stale += 1
-                if stale % 2 == 0:
-                    for group in optimiser.param_groups:
-                        group['lr'] /= 2
+            patience_out = stopping.check(score, step)
             bar.set_postfix(loss=f'{np.mean(losses[-config.eval_every :]):.4f}', val_ade=f'{score:.4f}')
-            if stale >= config.patience or time.monotonic() >= deadline:
-                stopped_by = 'patience' if stale >= config.patience else 'time_budget'
+            if patience_out or time.monotonic() >= deadline:
+                stopped_by = 'patience' if patience_out else 'time_budget'
                 break
         bar.close()
-        self.net.load_state_dict(best_state)
+        stopping.restore()
         return {
             'steps': step,
-            'best_step': best_step,
+            'best_step': stopping.best_step,
             'stopped_by': stopped_by,
-            'best_val_ade': float(best),
+            'best_val_ade': float(stopping.best),
             'first_train_loss': float(np.mean(losses[:10])),
             'final_train_loss': float(np.mean(losses[-10:])),
         }
