@@ -24,7 +24,6 @@ under 0.45 m is already a collision (radii 0.35 + 0.3 m), so the zones are measu
 from __future__ import annotations
 
 import enum
-import math
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -42,7 +41,7 @@ from dynoslam_common.metrics import MeanInterval, Percentiles, mean_interval, ra
 from dynoslam_common.padding import padded
 from dynoslam_common.records import NOT_STORED
 from dynoslam_experiments.slam_evaluation import detections_input
-from dynoslam_planner.forecast_age import forecast_at
+from dynoslam_planner.forecast_age import shifted
 from dynoslam_planner.latency import SentCommand, pose_at
 from dynoslam_planner.mpc import MpcPlanner, PlannerConfig, PlanStatus
 from dynoslam_sim.scenario import Scenario, ScenarioConfig, generate_scenario
@@ -334,9 +333,8 @@ def run_episode(
         # queued commands, the forecasts shifted by as long (dynoslam_planner.latency).
         queued = [SentCommand(i * dt, *c) for i, c in enumerate(planned)]
         start = pose_at(pose, 0.0, queued, len(planned) * dt)
-        aged = forecast_at(obstacles, len(planned) * dt, dt, config.planner.horizon, math.inf)
-        assert aged is not None  # no age bound
-        plan = planner.plan(start, scenario.robot_goal, aged.obstacles, planned[-1] if planned else command)
+        aged = [shifted(o, len(planned) * dt, dt, config.planner.horizon) for o in obstacles]
+        plan = planner.plan(start, scenario.robot_goal, aged, planned[-1] if planned else command)
         solve_times.append(plan.solve_time_s)
         fallbacks += plan.status is not PlanStatus.OPTIMAL
         planned.append((plan.speed, plan.angular_speed))

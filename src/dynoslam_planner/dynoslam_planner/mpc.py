@@ -374,10 +374,9 @@ class MpcPlanner:
         the robot stood 0.45 m from its goal for seconds that way. A step's constraint g >= 0 becomes
         w g + (1 - w) >= 0, blended towards a satisfied constant rather than scaled: a constraint identically 0
         at the goal is a pole of the interior point's log barrier and pushed plans off the goal (measured:
-        solver failures and 30-40 iterations near it). The weight w (``_arrival_weight``) is 0 within
-        half the stop radius and 1 from twice it (0.2 m, inside the simulator's success radius of 0.3 m), so
-        every step before the arrival keeps its constraints; the first step is checked in full
-        (``_unsafe_first_step``).
+        solver failures and 30-40 iterations near it). The weight w (``_arrival_weight``) is 1/2 at half the
+        stop radius, 0.97 at the simulator's success radius (0.3 m), so the steps before the arrival keep their
+        constraints; the first step is checked in full (``_unsafe_first_step``).
         """
         if not self._relaxes(goal):
             return np.ones(positions.shape[:-1])

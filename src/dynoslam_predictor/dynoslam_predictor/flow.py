@@ -49,12 +49,12 @@ from dynoslam_predictor.network import MotionNet, NetConfig, rollout
 from dynoslam_predictor.provenance import (
     deterministic_torch,
     git_state,
-    library_versions,
     stream_seed,
+    training_provenance,
     weights_sha256,
 )
 from dynoslam_predictor.scoring import score
-from dynoslam_predictor.training import EarlyStopping
+from dynoslam_predictor.training import EarlyStopping, fit_with_early_stopping
 
 BASES = ('gat', 'cvm')
 MIN_SCALE = 1e-3  # [m] floor of the residual's per-number std (the first steps of a GAT base barely vary)
@@ -371,32 +371,21 @@ class FlowTrainer:
         config, net = self.config, self.net
         parameters = list(net.field.parameters())
         optimiser = torch.optim.Adam(parameters, lr=config.learning_rate)
-        stopping, losses = EarlyStopping(net.field, optimiser, config.patience), []
-        deadline = np.inf if config.max_minutes is None else time.monotonic() + 60.0 * config.max_minutes
-        stopped_by, step = 'max_steps', 0
+        stopping = EarlyStopping(net.field, optimiser, config.patience)
         bar = tqdm(total=config.max_steps, desc='train gat_flow', file=sys.stderr, disable=not progress,
                    mininterval=5.0)
-        for step in range(1, config.max_steps + 1):
+
+        def step_loss() -> Tensor:
             rows = torch.as_tensor(self.rows.integers(len(self.train.residual), size=config.batch_size))
             x1 = (self.train.residual[rows] - net.offset) / net.scale
             x0 = torch.randn(x1.shape, generator=self.noise)
             t = torch.rand(len(x1), generator=self.noise)
-            loss = flow_matching_loss(net.velocity, x1, self.train.condition[rows], x0, t)
-            optimiser.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(parameters, 1.0)
-            optimiser.step()
-            losses.append(loss.item())
-            bar.update()
-            if step % config.eval_every and step < config.max_steps and time.monotonic() < deadline:
-                continue
-            score = self.validation_loss()
-            patience_out = stopping.check(score, step)
-            bar.set_postfix(loss=f'{np.mean(losses[-config.eval_every :]):.4f}', val=f'{score:.4f}')
-            if patience_out or time.monotonic() >= deadline:
-                stopped_by = 'patience' if patience_out else 'time_budget'
-                break
-        bar.close()
+            return flow_matching_loss(net.velocity, x1, self.train.condition[rows], x0, t)
+
+        step, stopped_by, losses = fit_with_early_stopping(
+            step_loss, parameters, optimiser, self.validation_loss, stopping,
+            config.max_steps, config.eval_every, config.max_minutes, bar, 'val',
+        )
         stopping.restore()
         return {
             'steps': step,
@@ -495,17 +484,7 @@ def train_flow(
         'metrics': {'validation': validation.to_dict()},
         'training_time_s': time.monotonic() - start,
         'provenance': {
-            'commit': code.commit,
-            'dirty': code.dirty,
-            'modified_files': list(code.modified),
-            'versions': library_versions(),
-            'threads': threads,
-            'deterministic_algorithms': True,
-            'seed': seed,
-            'steps': log['steps'],
-            'kept_step': log['best_step'],
-            'stopped_by': log['stopped_by'],
-            'weights_sha256': weights_sha256(state),
+            **training_provenance(code, threads, seed, log, state),
             'encoder_weights_sha256': weights_sha256(encoder_state),
         },
     }

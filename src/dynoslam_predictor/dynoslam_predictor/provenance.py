@@ -102,6 +102,28 @@ def weights_sha256(state_dict: Mapping[str, torch.Tensor]) -> str:
     return digest.hexdigest()
 
 
+def training_provenance(
+    code: GitState, threads: int, seed: int, log: Mapping[str, object], state: Mapping[str, torch.Tensor]
+) -> dict[str, object]:
+    """The ``provenance`` entries every trained card has: code, libraries, threads, seed, the fit's log, weights.
+
+    Callers add what is particular to their model (an init's or an encoder's weights hash) after these keys.
+    """
+    return {
+        'commit': code.commit,
+        'dirty': code.dirty,
+        'modified_files': list(code.modified),
+        'versions': library_versions(),
+        'threads': threads,
+        'deterministic_algorithms': True,
+        'seed': seed,
+        'steps': log['steps'],
+        'kept_step': log['best_step'],
+        'stopped_by': log['stopped_by'],
+        'weights_sha256': weights_sha256(state),
+    }
+
+
 def files_sha256(paths: Iterable[Path], root: Path) -> str:
     """SHA-256 of the files' paths relative to ``root`` and their bytes (a fingerprint of the data read)."""
     digest = hashlib.sha256()

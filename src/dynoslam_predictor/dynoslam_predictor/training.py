@@ -16,7 +16,7 @@ import copy
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -39,8 +39,8 @@ from dynoslam_predictor.network import NOISE_ROWS, MotionNet, NetConfig, noise_w
 from dynoslam_predictor.provenance import (
     deterministic_torch,
     git_state,
-    library_versions,
     stream_seed,
+    training_provenance,
     weights_sha256,
 )
 
@@ -146,6 +146,46 @@ class EarlyStopping:
         self.module.load_state_dict(self.best_state)
 
 
+def fit_with_early_stopping(
+    step_loss: Callable[[], torch.Tensor],
+    parameters: list[torch.nn.Parameter],
+    optimiser: torch.optim.Optimizer,
+    validate: Callable[[], float],
+    stopping: EarlyStopping,
+    max_steps: int,
+    eval_every: int,
+    max_minutes: float | None,
+    bar: tqdm,
+    score_name: str,
+) -> tuple[int, str, list[float]]:
+    """The training loop both trained networks share: a step of ``step_loss`` (gradient clipped at 1), and every
+    ``eval_every`` steps, at the last one or at the wall-clock budget a ``validate`` checked by ``stopping``.
+
+    Returns the steps taken, why it stopped ('patience', 'max_steps' or 'time_budget') and the training losses;
+    the caller restores the best state (``stopping.restore``).
+    """
+    deadline = np.inf if max_minutes is None else time.monotonic() + 60.0 * max_minutes
+    stopped_by, step, losses = 'max_steps', 0, []
+    for step in range(1, max_steps + 1):
+        loss = step_loss()
+        optimiser.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(parameters, 1.0)
+        optimiser.step()
+        losses.append(loss.item())
+        bar.update()
+        if step % eval_every and step < max_steps and time.monotonic() < deadline:
+            continue
+        score = validate()
+        patience_out = stopping.check(score, step)
+        bar.set_postfix(loss=f'{np.mean(losses[-eval_every:]):.4f}', **{score_name: f'{score:.4f}'})
+        if patience_out or time.monotonic() >= deadline:
+            stopped_by = 'patience' if patience_out else 'time_budget'
+            break
+    bar.close()
+    return step, stopped_by, losses
+
+
 class Trainer:
     """One training run: the network, the data windows, the random streams and the progress bar."""
 
@@ -191,28 +231,15 @@ class Trainer:
         at the wall-clock budget ('time_budget': how many steps that is depends on the machine's speed and load).
         """
         config = self.config
-        optimiser = torch.optim.Adam(self.net.parameters(), lr=config.learning_rate)
-        stopping, losses = EarlyStopping(self.net, optimiser, config.patience), []
-        deadline = np.inf if config.max_minutes is None else time.monotonic() + 60.0 * config.max_minutes
-        stopped_by = 'max_steps'
+        parameters = list(self.net.parameters())
+        optimiser = torch.optim.Adam(parameters, lr=config.learning_rate)
+        stopping = EarlyStopping(self.net, optimiser, config.patience)
         bar = tqdm(total=config.max_steps, desc=f'train {self.model}', file=sys.stderr, disable=not self.progress)
-        for step in range(1, config.max_steps + 1):
-            loss = rollout_loss(self.net, self._random_batch(self.mean_windows, config.batch_size))
-            optimiser.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(self.net.parameters(), 1.0)
-            optimiser.step()
-            losses.append(loss.item())
-            bar.update()
-            if step % config.eval_every and step < config.max_steps and time.monotonic() < deadline:
-                continue
-            score = self._validate()
-            patience_out = stopping.check(score, step)
-            bar.set_postfix(loss=f'{np.mean(losses[-config.eval_every :]):.4f}', val_ade=f'{score:.4f}')
-            if patience_out or time.monotonic() >= deadline:
-                stopped_by = 'patience' if patience_out else 'time_budget'
-                break
-        bar.close()
+        step, stopped_by, losses = fit_with_early_stopping(
+            lambda: rollout_loss(self.net, self._random_batch(self.mean_windows, config.batch_size)),
+            parameters, optimiser, self._validate, stopping,
+            config.max_steps, config.eval_every, config.max_minutes, bar, 'val_ade',
+        )
         stopping.restore()
         return {
             'steps': step,
@@ -330,17 +357,7 @@ def train(
         'metrics': metrics,
         'training_time_s': time.monotonic() - start,
         'provenance': {
-            'commit': code.commit,
-            'dirty': code.dirty,
-            'modified_files': list(code.modified),
-            'versions': library_versions(),
-            'threads': threads,
-            'deterministic_algorithms': True,
-            'seed': seed,
-            'steps': log['steps'],
-            'kept_step': log['best_step'],
-            'stopped_by': log['stopped_by'],
-            'weights_sha256': weights_sha256(state),
+            **training_provenance(code, threads, seed, log, state),
             'initial_weights_sha256': None if initial_state is None else weights_sha256(initial_state),
         },
     }
