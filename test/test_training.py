@@ -87,3 +87,59 @@ def test_rotation_augmentation_is_seeded_and_changes_the_training(scenes: list) 
     for a, b in zip(first, second, strict=True):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
     assert any(not torch.equal(a, b) for a, b in zip(first, plain.net.state_dict().values(), strict=True))
+
+
+def test_padded_chunks_partition_the_windows_at_the_least_padded_cost() -> None:
+    from itertools import combinations
+
+    from dynoslam_predictor.evaluation import padded_chunks
+
+    sizes = np.array([3, 40, 1, 38, 2, 5, 75, 4])
+    chunks = padded_chunks(sizes, overhead=500)
+    assert sorted(np.concatenate(chunks).tolist()) == list(range(len(sizes)))
+
+    def cost(parts: list) -> float:
+        return sum(len(part) * (sizes[part].max() + 1) * sizes[part].max() + 500 for part in parts)
+
+    # Against every split of the size-sorted windows into contiguous chunks (2^7 of them).
+    order = np.argsort(-sizes, kind='stable')
+    best = min(
+        cost([order[a:b] for a, b in zip((0, *cuts), (*cuts, len(order)), strict=True)])
+        for count in range(len(order))
+        for cuts in combinations(range(1, len(order)), count)
+    )
+    assert cost(chunks) == pytest.approx(best)
+    assert [75] in [sizes[part].tolist() for part in chunks]  # the 75-agent window is not padded into the others
+    assert len(padded_chunks(sizes, overhead=1e12)) == 1  # overhead dominating: one batch as before
+
+
+def test_the_chunked_losses_equal_the_padded_batch_means(scenes: list) -> None:
+    """``rollout_loss`` and the NLL sum over chunks of similar window sizes; the value is the padded batch's."""
+    from dynoslam_predictor.evaluation import Batch
+    from dynoslam_predictor.network import MotionNet, rollout
+    from dynoslam_predictor.training import gaussian_nll, rollout_loss
+
+    torch.manual_seed(3)
+    net = MotionNet(TrainingConfig().network('gat'))
+    torch.nn.init.normal_(net.out.weight, std=0.05)
+    windows = Windows(scenes, 5, 10)
+    many = windows.batch(windows.spread(8))
+    few = Windows(scenes[:1], 5, 10)
+    small = few.batch(few.spread(4)[:4])
+    small = Batch(small.past[:, :2], small.future[:, :2], small.robot_past, small.dt)  # 2 agents of 4
+    agents = many.past.shape[1]
+    pad = np.full((len(small.past), agents - 2, *small.past.shape[2:]), np.nan)
+    pad_future = np.full((len(small.past), agents - 2, *small.future.shape[2:]), np.nan)
+    batch = Batch(
+        np.concatenate([many.past, np.concatenate([small.past, pad], 1)]),
+        np.concatenate([many.future, np.concatenate([small.future, pad_future], 1)]),
+        np.concatenate([many.robot_past, small.robot_past]),
+        many.dt,
+    )
+    assert len(batch.chunks(overhead=0.0)) > 1
+    future, known = batch.target()
+    padded = ((rollout(net, batch.state(), 10, batch.dt) - future) ** 2).sum(-1)[known].mean()
+    assert rollout_loss(net, batch).item() == pytest.approx(padded.item(), rel=1e-5)
+    # The NLL draws its Monte-Carlo noise per chunk (other draws than one padded batch): finite, and seeded.
+    first = gaussian_nll(net, batch, 2, torch.Generator().manual_seed(0)).item()
+    assert np.isfinite(first) and gaussian_nll(net, batch, 2, torch.Generator().manual_seed(0)).item() == first

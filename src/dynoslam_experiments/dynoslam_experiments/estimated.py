@@ -65,6 +65,9 @@ class HistoryWindows(WindowSource):
     def __len__(self) -> int:
         return len(self.offsets) - 1
 
+    def sizes(self, rows: np.ndarray) -> np.ndarray:
+        return np.diff(self.offsets)[np.asarray(rows, dtype=int)]
+
     def window(self, row: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rows = slice(self.offsets[row], self.offsets[row + 1])
         return self.past[rows], self.future[rows], self.robot[row]

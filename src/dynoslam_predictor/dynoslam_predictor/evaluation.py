@@ -15,6 +15,41 @@ from dynoslam_predictor.network import MotionNet, noise_with_silent_first, rollo
 
 COVERAGE_LEVELS = {'1sigma': 1.0, '2sigma': 4.0}  # squared Mahalanobis radius of each ellipse
 COVERAGE_TARGETS = {'1sigma': 1.0 - np.exp(-0.5), '2sigma': 1.0 - np.exp(-2.0)}  # 2-D Gaussian: 39.3 %, 86.5 %
+CHUNK_OVERHEAD = 5000
+"""Padded agent pairs the fixed cost of one more rollout call is worth, in ``padded_chunks``' cost model. Measured
+on this machine (ETH fold, 12-step rollout with its backward, 32 windows, 1 thread): 33 ms with 1 agent per window,
+56 ms with 10, 700 ms with 75, i.e. ~30 ms per call and ~4 us per padded pair. A 32-window training step took
+386 ms as one padded batch, 238 / 213 / 193 ms chunked with an overhead of 500 / 2,000 / 8,000 pairs and
+144 ms with 5,000 (measured later, quieter machine)."""
+EVALUATION_PAIRS = 50_000
+"""Padded agent pairs per evaluation rollout at most (all Monte-Carlo copies counted). Deterministic validation of
+the ETH fold's 2,000 windows: 1.28 s at 200,000, 0.62 s at 50,000 and 20,000, 1.04 s at 5,000 (cache-sized tensors
+against per-call overhead)."""
+
+
+def padded_chunks(sizes: np.ndarray, overhead: float = CHUNK_OVERHEAD) -> list[np.ndarray]:
+    """Windows (indices into ``sizes``, their agent counts) split into chunks that minimise the padded cost
+    sum(len(chunk) * (max + 1) * max + overhead) over the chunks (exact, by dynamic programming over the windows
+    sorted by size; O(n^2), meant for a training batch).
+
+    Why: the pair features are dense over the agents padded to a batch's largest window. ETH/UCY windows hold 6
+    agents at the median and up to 75, so a random 32-window batch is padded to ~56 and 89 % of its pair
+    computations are padding (measured on the five folds' training windows); a training step took 0.43 s.
+    """
+    order = np.argsort(-np.asarray(sizes), kind='stable')
+    pairs = [(int(size) + 1) * int(size) for size in np.asarray(sizes)[order]]
+    best = [0.0] + [np.inf] * len(order)  # best[j]: cost of the j largest windows
+    start = [0] * (len(order) + 1)
+    for stop in range(1, len(order) + 1):
+        for first in range(stop):  # chunk = sorted windows first..stop-1, padded to the first (the largest)
+            cost = best[first] + (stop - first) * pairs[first] + overhead
+            if cost < best[stop]:
+                best[stop], start[stop] = cost, first
+    chunks, stop = [], len(order)
+    while stop > 0:
+        chunks.append(order[start[stop] : stop])
+        stop = start[stop]
+    return chunks[::-1]
 
 
 @dataclass(frozen=True)
@@ -52,6 +87,25 @@ class Batch:
 
         return Batch(turn(self.past), turn(self.future), turn(self.robot_past), self.dt)
 
+    def sizes(self) -> np.ndarray:
+        """(B,) agents of each window: its rows before the padding (all-NaN past rows at the end)."""
+        filled = np.isfinite(self.past).any(axis=(2, 3))
+        agents = filled.shape[1]
+        return np.where(filled.any(axis=1), agents - np.argmax(filled[:, ::-1], axis=1), 0)
+
+    def subset(self, windows: np.ndarray) -> Batch:
+        """The ``windows`` of the batch, padded only to the largest of them."""
+        agents = max(int(self.sizes()[windows].max()), 1) if len(windows) else 1
+        return Batch(self.past[windows, :agents], self.future[windows, :agents], self.robot_past[windows], self.dt)
+
+    def chunks(self, overhead: float = CHUNK_OVERHEAD) -> list[Batch]:
+        """The batch as sub-batches of similar window sizes, each padded to its own largest (``padded_chunks``).
+
+        A loss summed over the chunks and divided by the total count equals the whole batch's mean: padding
+        agents are masked out of every attention and every loss term.
+        """
+        return [self.subset(windows) for windows in padded_chunks(self.sizes(), overhead)]
+
 
 class WindowSource:
     """Training/evaluation windows: past (A, H + 1, 2), future (A, T, 2) and robot (2, 2) per row, in batches."""
@@ -80,10 +134,23 @@ class WindowSource:
             robot[number] = window_robot
         return Batch(past, future, robot, self.dt)
 
-    def batches(self, rows: np.ndarray, size: int) -> Iterator[Batch]:
-        """``rows`` in consecutive batches of ``size``."""
-        for start in range(0, len(rows), size):
-            yield self.batch(rows[start : start + size])
+    def sizes(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows),) agents of each window."""
+        return np.array([len(self.window(row)[0]) for row in rows], dtype=int)
+
+    def batches(self, rows: np.ndarray, size: int, max_pairs: int = EVALUATION_PAIRS) -> Iterator[Batch]:
+        """``rows`` in batches of at most ``size`` windows and ``max_pairs`` padded agent pairs (at least one
+        window), the rows sorted by their number of agents so that a batch pads little (the metrics are sums over
+        windows: their order does not matter, only which Monte-Carlo draws each window gets)."""
+        rows = np.asarray(rows)
+        sizes = self.sizes(rows)
+        order = np.argsort(-sizes, kind='stable')
+        start = 0
+        while start < len(order):
+            widest = int(sizes[order[start]])
+            count = max(1, min(size, max_pairs // max((widest + 1) * widest, 1)))
+            yield self.batch(rows[order[start : start + count]])
+            start += count
 
     def spread(self, count: int) -> np.ndarray:
         """``count`` rows evenly spread over all windows (a fixed validation subset)."""
@@ -104,6 +171,16 @@ class Windows(WindowSource):
             steps = np.flatnonzero((finite[1:] & finite[:-1]).any(axis=1)[: len(finite) - 2]) + 1
             index.append(np.column_stack([np.full(len(steps), number), steps]))
         self.index = np.concatenate(index)
+        self._finite = [np.isfinite(scene.positions).all(axis=2) for scene in scenes]
+
+    def sizes(self, rows: np.ndarray) -> np.ndarray:
+        """(len(rows),) agents of each window: present at its step and the one before."""
+        out = np.empty(len(rows), dtype=int)
+        for number, row in enumerate(rows):
+            scene_number, step = self.index[row]
+            finite = self._finite[scene_number]
+            out[number] = int((finite[step - 1] & finite[step]).sum())
+        return out
 
     def __len__(self) -> int:
         return len(self.index)
@@ -227,7 +304,8 @@ def evaluate(
     steps = metric_steps(times, windows.dt, windows.horizon)
     cvm, model = Accumulator(windows.horizon), Accumulator(windows.horizon)
     generator = torch.Generator().manual_seed(seed)
-    for batch in windows.batches(rows, max(1, groups // max(samples, 1))):
+    copies = samples + 1 if samples else 1
+    for batch in windows.batches(rows, max(1, groups // max(samples, 1)), EVALUATION_PAIRS // copies):
         cvm.add(cvm_positions(batch), batch)
         if net is None:
             continue

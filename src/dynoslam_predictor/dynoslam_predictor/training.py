@@ -92,31 +92,43 @@ class TrainingConfig:
 
 
 def rollout_loss(net: MotionNet, batch: Batch) -> torch.Tensor:
-    """Mean squared position error of a teacher-free rollout over the batch's future."""
-    future, known = batch.target()
-    positions = rollout(net, batch.state(), future.shape[2], batch.dt)
-    return ((positions - future) ** 2).sum(-1)[known].mean()
+    """Mean squared position error of a teacher-free rollout over the batch's future.
+
+    Rolled out in chunks of similar window sizes (``Batch.chunks``; the same mean as one padded batch): an ETH/UCY
+    step takes half the time (``evaluation.CHUNK_OVERHEAD``).
+    """
+    total, count = torch.zeros(()), 0
+    for part in batch.chunks():
+        future, known = part.target()
+        positions = rollout(net, part.state(), future.shape[2], part.dt)
+        total = total + ((positions - future) ** 2).sum(-1)[known].sum()
+        count += int(known.sum())
+    return total / count if count else total * np.nan
 
 
 def gaussian_nll(net: MotionNet, batch: Batch, samples: int, generator: torch.Generator) -> torch.Tensor:
     """NLL of the true positions under the Monte-Carlo forecast of ``samples`` rollouts: centred on the noise-free
     rollout, covariance the samples' second moment about it (``forecast_from_samples``)."""
-    future, known = batch.target()
-    windows, agents, horizon = future.shape[0], future.shape[1], future.shape[2]
-    noise = noise_with_silent_first(horizon, windows, samples + 1, agents, generator)
-    positions = rollout(net, batch.state().repeated(samples + 1), horizon, batch.dt, noise)
-    positions = positions.unflatten(0, (windows, samples + 1))
-    center = positions[:, 0]
-    centred = positions[:, 1:] - center[:, None]
-    cov = torch.einsum('bnati,bnatj->batij', centred, centred) / samples + COVARIANCE_JITTER * torch.eye(2)
-    error = torch.where(known[..., None], future - center, 0.0)  # no NaN gradients from padding
-    det = torch.where(known, cov[..., 0, 0] * cov[..., 1, 1] - cov[..., 0, 1] ** 2, 1.0)
-    quadratic = (
-        cov[..., 1, 1] * error[..., 0] ** 2
-        - 2 * cov[..., 0, 1] * error[..., 0] * error[..., 1]
-        + cov[..., 0, 0] * error[..., 1] ** 2
-    ) / det
-    return (0.5 * (torch.log(det) + quadratic))[known].mean()
+    total, count = torch.zeros(()), 0
+    for part in batch.chunks():  # as in ``rollout_loss``
+        future, known = part.target()
+        windows, agents, horizon = future.shape[0], future.shape[1], future.shape[2]
+        noise = noise_with_silent_first(horizon, windows, samples + 1, agents, generator)
+        positions = rollout(net, part.state().repeated(samples + 1), horizon, part.dt, noise)
+        positions = positions.unflatten(0, (windows, samples + 1))
+        center = positions[:, 0]
+        centred = positions[:, 1:] - center[:, None]
+        cov = torch.einsum('bnati,bnatj->batij', centred, centred) / samples + COVARIANCE_JITTER * torch.eye(2)
+        error = torch.where(known[..., None], future - center, 0.0)  # no NaN gradients from padding
+        det = torch.where(known, cov[..., 0, 0] * cov[..., 1, 1] - cov[..., 0, 1] ** 2, 1.0)
+        quadratic = (
+            cov[..., 1, 1] * error[..., 0] ** 2
+            - 2 * cov[..., 0, 1] * error[..., 0] * error[..., 1]
+            + cov[..., 0, 0] * error[..., 1] ** 2
+        ) / det
+        total = total + (0.5 * (torch.log(det) + quadratic))[known].sum()
+        count += int(known.sum())
+    return total / count if count else total * np.nan
 
 
 class EarlyStopping:
