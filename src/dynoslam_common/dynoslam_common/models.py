@@ -46,7 +46,8 @@ class ModelName(enum.StrEnum):
 
 
 SHIPPED_MODELS = (ModelName.CVM, ModelName.MLP, ModelName.GAT, ModelName.GAT_STOCHASTIC)
-"""What the nodes and the command line offer (the MLP's noise is not calibrated for shipping). ``gat_flow`` is
-not among them: it is measured offline only (docs/predictor.md), though ``load_predictor`` and the predictor node
-serve it by name."""
-LEARNED_MODELS = tuple(m for m in SHIPPED_MODELS if m.learned)
+"""What the nodes and the command line offer by default (the MLP's noise is not calibrated for shipping)."""
+MEASURED_MODELS = (*SHIPPED_MODELS, ModelName.GAT_FLOW)
+"""What the experiments (evaluate, closed-loop), ``launch`` and ``graph-eval`` accept: the shipped models and
+``gat_flow``, the generative head measured beside the stochastic GAT everywhere the GAT appears (docs/predictor.md)."""
+LEARNED_MODELS = tuple(m for m in MEASURED_MODELS if m.learned)

@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
-from dynoslam_common.models import LEARNED_MODELS
+from dynoslam_common.models import LEARNED_MODELS, MEASURED_MODELS
 from dynoslam_common.parallel import EngineUnavailable, add_engine_arguments, engine_config
 from dynoslam_common.readiness import DEFAULT_READY_TIMEOUT_S
 from dynoslam_common.ros_env import Discovery
@@ -473,7 +473,7 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
                         help='none: the simulator gives no ids and dynamic_slam associates the detections itself '
                         '(published ids are its track ids); the same as -p hsfm_sim.association:=none '
                         '-p dynamic_slam.association:=none')
-    launch.add_argument('--model', choices=['cvm', 'mlp', 'gat', 'gat_stochastic'], default='gat_stochastic',
+    launch.add_argument('--model', choices=[str(m) for m in MEASURED_MODELS], default='gat_stochastic',
                         help="motion_predictor's model (default gat_stochastic, shipped weights)")
     launch.add_argument('--bag-dir', type=Path, default=DEFAULT_BAG_DIR, help='where bags go (default bags/)')
     launch.add_argument('--log-dir', type=Path, default=Path('log'), help='where node logs go (default log/)')

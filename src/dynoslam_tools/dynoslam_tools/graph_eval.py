@@ -28,6 +28,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from dynoslam_common.models import MEASURED_MODELS
 from dynoslam_common.parameters import load_defaults
 from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
 from dynoslam_experiments.bag_episode import read_bag
@@ -46,7 +47,7 @@ from dynoslam_tools.arguments import page_command
 from dynoslam_tools.overrides import parameter_overrides
 
 CPU_SAMPLE_PERIOD_S = 0.05
-MODELS = ('cvm', 'mlp', 'gat', 'gat_stochastic')
+MODELS = tuple(str(m) for m in MEASURED_MODELS)
 STARTED = re.compile(r'\[launch\] started (\S+) \(pid (\d+)\)')
 ECHOED = ('[launch]', 'episode ended')  # launch output lines repeated on stderr (all of it goes to the log)
 
