@@ -159,3 +159,15 @@ def test_a_lagging_node_extends_the_histories_without_forecasting(ros_context, s
     assert [float(p[0]) for p in node.buffer.tracks[1]] == pytest.approx([0.1, 0.2]) and received == []
     node.destroy_node()
     probe.destroy_node()
+
+
+def test_the_node_serves_the_flow_head_with_its_encoders_history(ros_context) -> None:
+    """gat_flow (the flow head on the frozen GAT) reads as many positions as the GAT: its encoder's H + 1."""
+    from dynoslam_predictor.models import load_predictor
+
+    node = MotionPredictorNode(context=ros_context, parameter_overrides=[Parameter('model', value='gat_flow')])
+    try:
+        assert node.core.predictor.name == 'gat_flow'
+        assert node.buffer.length == load_predictor('gat').net.config.features.history + 1
+    finally:
+        node.destroy_node()

@@ -91,7 +91,7 @@ def test_the_launcher_passes_the_opt_in_to_its_children(monkeypatch, tmp_path) -
     assert discovery is Discovery.LOCALHOST and env[DISCOVERY_RANGE] == 'LOCALHOST'
 
 
-@pytest.mark.parametrize('model', ['cvm', 'gat_stochastic'])
+@pytest.mark.parametrize('model', ['cvm', 'gat_stochastic', 'gat_flow'])
 def test_the_predictor_warm_up_leaves_the_episode_forecasts_unchanged(model) -> None:
     from dynoslam_predictor.histories import history_length
     from dynoslam_predictor.interface import History

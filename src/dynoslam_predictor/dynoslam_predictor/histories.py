@@ -73,6 +73,10 @@ class HistoryBuffer:
 
 
 def history_length(predictor: object) -> int:
-    """Positions of history a predictor reads: a learned model's feature history H + 1; 2 for CVM."""
+    """Positions of history a predictor reads: a learned model's feature history H + 1 (the flow head's: that of
+    the frozen GAT it is conditioned on); 2 for CVM."""
     net = getattr(predictor, 'net', None)
-    return 2 if net is None else net.config.features.history + 1
+    if net is None:
+        return 2
+    encoder = getattr(net, 'encoder', net)  # ``flow.FlowNet`` holds its ``MotionNet`` as ``encoder``
+    return encoder.config.features.history + 1
