@@ -362,3 +362,16 @@ def test_both_elimination_orders_give_the_same_estimates(prior: MotionPrior) -> 
     small.update(_crowd(4, 1, seed=1).inputs[0])
     big.update(_crowd(17, 1, seed=1).inputs[0])  # 2 x 17 + 3 > 3 x (8 + 8 / 2), with or without velocities
     assert not small.robot_last and big.robot_last
+
+
+def test_a_stochastic_forecasts_prior_takes_its_covariance_or_the_fixed_one() -> None:
+    from dynoslam_backend.priors import PriorConfig, PriorCovariance, velocity_priors
+
+    last_two = np.array([[[0.0, 0.0], [0.1, 0.0]]])
+    means, covariances = np.array([[0.22, 0.0]]), np.array([[[0.04**2, 0.0], [0.0, 0.01**2]]])
+    forecast = velocity_priors([3], last_two, means, covariances, 0.1)[3]
+    fixed = velocity_priors([3], last_two, means, covariances, 0.1, PriorConfig(covariance=PriorCovariance.FIXED))[3]
+    np.testing.assert_allclose(forecast.mean, [1.2, 0.0])
+    np.testing.assert_allclose(fixed.mean, [1.2, 0.0])
+    np.testing.assert_allclose(np.diag(forecast.covariance), [0.4**2 + 0.05**2, 0.1**2 + 0.05**2])
+    np.testing.assert_allclose(fixed.covariance, 0.15**2 * np.eye(2))

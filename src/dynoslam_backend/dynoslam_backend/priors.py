@@ -8,6 +8,7 @@ forecast (floored at ``min_velocity_std``), or ``velocity_std``^2 I for a determ
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,12 +26,25 @@ class TrackHistories:
     robot: np.ndarray  # (L, 2), NaN before the window's first step
 
 
+class PriorCovariance(enum.StrEnum):
+    """Where a velocity prior's covariance comes from."""
+
+    FORECAST = 'forecast'  # a stochastic forecast's first-step covariance / dt^2 (a deterministic one: FIXED)
+    FIXED = 'fixed'  # velocity_std^2 I for every model
+
+
 @dataclass(frozen=True)
 class PriorConfig:
-    """How forecasts become velocity priors."""
+    """How forecasts become velocity priors.
+
+    ``covariance`` FORECAST or FIXED is a trade-off, measured (``dynoslam evaluate --prior gat_stochastic
+    --prior-covariance forecast|fixed``, docs/predictor.md): the forecast's own covariance gives the better
+    pedestrian estimates, the fixed one the better forecasts from them.
+    """
 
     velocity_std: float = 0.15  # [m/s] sigma of a deterministic forecast's prior
     min_velocity_std: float = 0.05  # [m/s] floor of a stochastic forecast's sigmas
+    covariance: PriorCovariance = PriorCovariance.FORECAST
 
 
 def track_histories(slam: DynamicSlam, estimate: StepEstimate, length: int) -> TrackHistories | None:
@@ -70,7 +84,7 @@ def velocity_priors(
     now = last_two[:, 1]
     velocities = (first_means - now) / dt
     baselines = (now - last_two[:, 0]) / dt
-    if first_covariances is None:
+    if first_covariances is None or config.covariance is PriorCovariance.FIXED:
         spread = np.broadcast_to(config.velocity_std**2 * np.eye(2), (len(ids), 2, 2))
     else:
         symmetric = 0.5 * (first_covariances + first_covariances.swapaxes(-1, -2))

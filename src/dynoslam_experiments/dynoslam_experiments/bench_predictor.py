@@ -9,7 +9,7 @@ import numpy as np
 from dynoslam_predictor.interface import History, Predictor
 
 LATENCY_GOAL_MS = 10.0  # p95 of the stochastic GAT forecast (15 pedestrians x 32 samples x 20 steps)
-MODELS = ('gat_stochastic', 'gat', 'mlp', 'cvm')
+MODELS = ('gat_stochastic', 'gat_flow', 'gat', 'mlp', 'cvm')  # gat_flow: measured beside the stochastic GAT
 
 
 def synthetic_history(pedestrians: int, history: int, dt: float = 0.1, seed: int = 0) -> History:

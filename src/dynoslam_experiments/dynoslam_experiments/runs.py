@@ -113,6 +113,7 @@ class BackendExperiment:
     engine: EngineConfig = LOCAL  # where the workers run (the results do not depend on it)
     landmarks: int | None = None  # static posts; None: the scenario's default (8), 0: none
     association: str = 'ids'  # ids: the sensor's; none: no ids, the backend associates (CLEAR-MOT scored)
+    prior_covariance: str = 'forecast'  # a learned prior's covariance (``priors.PriorCovariance``)
 
     @property
     def protocols(self) -> tuple[str, ...]:
@@ -149,9 +150,11 @@ def run_backend(experiment: BackendExperiment) -> tuple[list[EpisodeMetrics], Ba
         seeds = split_seeds(experiment.data, 'test')[: experiment.episodes]
         load_recording = partial(load_recording, experiment.data, sensors=sensors)
     if learned:
+        from dynoslam_backend.priors import PriorConfig, PriorCovariance
         from dynoslam_experiments.slam_priors import make_learned_forecaster
 
-        make_forecaster = partial(make_learned_forecaster, experiment.prior)
+        priors = PriorConfig(covariance=PriorCovariance(experiment.prior_covariance))
+        make_forecaster = partial(make_learned_forecaster, experiment.prior, priors=priors)
     episode = partial(evaluate_episode, config=config, make_forecaster=make_forecaster, load_recording=load_recording)
     results = map_with_progress(episode, seeds, experiment.workers, f'evaluate {experiment.prior}', experiment.engine)
     source = f'dataset {experiment.data} (test split)' if experiment.data else 'simulated (go-to-goal robot)'

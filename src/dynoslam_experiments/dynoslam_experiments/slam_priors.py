@@ -48,14 +48,17 @@ class LearnedForecaster:
         return StepForecasts({p: f for p, f in forecasts.items() if p in priors}, priors)
 
 
-def make_learned_forecaster(model: str, num_samples: int = 32, threads: int = 1) -> LearnedForecaster:
-    """The shipped ``model`` ('cvm', 'mlp', 'gat', 'gat_stochastic') as a forecaster; torch on ``threads``."""
+def make_learned_forecaster(
+    model: str, num_samples: int = 32, threads: int = 1, priors: PriorConfig | None = None
+) -> LearnedForecaster:
+    """The shipped ``model`` ('cvm', 'mlp', 'gat', 'gat_stochastic', 'gat_flow') as a forecaster whose velocity
+    priors follow ``priors``; torch on ``threads``."""
     import torch
 
     from dynoslam_predictor.service import make_predictor
 
     torch.set_num_threads(threads)
-    return LearnedForecaster(make_predictor(model), num_samples=num_samples)
+    return LearnedForecaster(make_predictor(model), num_samples=num_samples, priors=priors or PriorConfig())
 
 
 def make_planner_forecaster(

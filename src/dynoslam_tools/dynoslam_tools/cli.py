@@ -321,7 +321,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         prior=args.prior, episodes=args.episodes, seed=args.seed, data=args.data, protocol=args.protocol,
         window=args.window, huber=args.huber, pedestrians=args.pedestrians, field_of_view=args.field_of_view,
         miss_probability=args.miss_probability, workers=args.workers, engine=engine_config(args),
-        landmarks=args.landmarks, association=args.association,
+        landmarks=args.landmarks, association=args.association, prior_covariance=args.prior_covariance,
     )
     if args.prior in LEARNED_MODELS and args.protocol != 'online':
         print('[dynoslam evaluate] learned priors: online protocol only (the windowed solver has no predictor)')
@@ -582,6 +582,9 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     _episode_options(evaluate, episodes=100)
     evaluate.add_argument('--prior', choices=['none', 'cvm', *LEARNED_MODELS], default='cvm',
                           help='pedestrian motion prior (learned ones from the shipped weights)')
+    evaluate.add_argument('--prior-covariance', choices=['forecast', 'fixed'], default='forecast',
+                          help="a learned prior's covariance: a stochastic forecast's first step (forecast), or "
+                          "the fixed learned velocity std for every model (fixed)")
     evaluate.add_argument('--data', type=Path, help="episodes of this dataset's test split instead of simulating")
     evaluate.add_argument('--protocol', choices=['windowed', 'online', 'both'], default='both')
     evaluate.add_argument('--window', type=positive_int, default=20, help='window length in steps')
