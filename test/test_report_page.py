@@ -51,7 +51,7 @@ def interval(mean: float, low: float | None = None, high: float | None = None) -
 
 
 def accuracy(robot: MeanInterval, lm: MeanInterval) -> AccuracySummary:
-    return AccuracySummary(robot, lm, interval(0.01), interval(0.005), interval(0.02))
+    return AccuracySummary(robot, lm, interval(0.01), interval(0.005), interval(0.02), lm_rmse_undetected=lm)
 
 
 def summary(
@@ -166,7 +166,7 @@ def results(meets: bool) -> ReportResults:
 @pytest.mark.parametrize('meets', [True, False])
 def test_every_goal_row_follows_the_numbers(meets: bool) -> None:
     checks = goal_checks(results(meets))
-    assert len(checks) == 20 and all(check.met is meets for check in checks), [c for c in checks if c.met != meets]
+    assert len(checks) == 21 and all(check.met is meets for check in checks), [c for c in checks if c.met != meets]
     rows = goal_rows(results(meets))
     assert {row[2] for row in rows} == ({'yes'} if meets else {'**no**'})
     assert ['stochastic GAT Pred RMSE 2 s ≤ 0.75 × CVM (online)', '0.70 ×' if meets else '0.90 ×',
@@ -185,7 +185,9 @@ def test_a_section_not_run_is_neither_met_nor_missed() -> None:
     partial = replace(results(True), degraded=None, cost=None, ethucy=None, closed_loop=None)
     rows = goal_rows(partial)
     assert ['stochastic GAT LM RMSE, degraded sensing, ≤ 0.9 × CVM', 'not run', '–'] in rows
-    assert len(rows) == 11 and not any('ETH/UCY' in row[0] or 'closed loop' in row[0] for row in rows)
+    assert ['stochastic GAT LM RMSE of tracked, undetected pedestrians, degraded sensing, ≤ 0.9 × CVM', 'not run',
+            '–'] in rows
+    assert len(rows) == 12 and not any('ETH/UCY' in row[0] or 'closed loop' in row[0] for row in rows)
 
 
 def test_headline_says_yes_or_no_and_quotes_the_paper() -> None:

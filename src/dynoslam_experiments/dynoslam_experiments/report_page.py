@@ -69,6 +69,11 @@ def online_lm_rmse(summary: BackendSummary) -> MeanInterval | None:
     return None if summary.online is None else summary.online.lm_rmse
 
 
+def online_lm_rmse_undetected(summary: BackendSummary) -> MeanInterval | None:
+    """LM RMSE of the tracked pedestrians at the steps they were not detected (the estimate rests on the prior)."""
+    return None if summary.online is None else summary.online.lm_rmse_undetected
+
+
 def coverage(level: int, horizon: Horizon) -> Metric:
     """Share of truths inside the ``level``-sigma ellipse at ``horizon`` (online)."""
     return lambda s: None if horizon not in s.calibration else s.calibration[horizon].coverage[level]
@@ -541,6 +546,10 @@ def goal_checks(results: ReportResults) -> list[GoalCheck]:
     bound = GOALS.degraded_lm_vs_cvm
     degraded = ratio_to_cvm(results.degraded, Method.GAT_STOCHASTIC, online_lm_rmse)
     checks.append(_check(f'stochastic GAT LM RMSE, degraded sensing, ≤ {bound} × CVM', degraded, lambda r: r <= bound))
+    # issue 14 states the goal on the metric that counts the undetected steps, where the prior alone carries a track
+    undetected = ratio_to_cvm(results.degraded, Method.GAT_STOCHASTIC, online_lm_rmse_undetected)
+    label = f'stochastic GAT LM RMSE of tracked, undetected pedestrians, degraded sensing, ≤ {bound} × CVM'
+    checks.append(_check(label, undetected, lambda r: r <= bound))
     checks += closed_loop_goals(results)
     ethucy = results.ethucy or {}
     gat, stochastic, cvm_run = (ethucy.get(m) for m in (Method.GAT, Method.GAT_STOCHASTIC, Method.CVM))
