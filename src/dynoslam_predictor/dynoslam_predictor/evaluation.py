@@ -27,6 +27,11 @@ the ETH fold's 2,000 windows: 1.28 s at 200,000, 0.62 s at 50,000 and 20,000, 1.
 against per-call overhead)."""
 
 
+def padded_pairs(agents: int) -> int:
+    """Agent pairs of one window of ``agents`` padded agents: each against the others and the robot."""
+    return (agents + 1) * agents
+
+
 def padded_chunks(sizes: np.ndarray, overhead: float = CHUNK_OVERHEAD) -> list[np.ndarray]:
     """Windows (indices into ``sizes``, their agent counts) split into chunks that minimise the padded cost
     sum(len(chunk) * (max + 1) * max + overhead) over the chunks (exact, by dynamic programming over the windows
@@ -37,7 +42,7 @@ def padded_chunks(sizes: np.ndarray, overhead: float = CHUNK_OVERHEAD) -> list[n
     computations are padding (measured on the five folds' training windows); a training step took 0.43 s.
     """
     order = np.argsort(-np.asarray(sizes), kind='stable')
-    pairs = [(int(size) + 1) * int(size) for size in np.asarray(sizes)[order]]
+    pairs = [padded_pairs(int(size)) for size in np.asarray(sizes)[order]]
     best = [0.0] + [np.inf] * len(order)  # best[j]: cost of the j largest windows
     start = [0] * (len(order) + 1)
     for stop in range(1, len(order) + 1):
@@ -93,9 +98,9 @@ class Batch:
         agents = filled.shape[1]
         return np.where(filled.any(axis=1), agents - np.argmax(filled[:, ::-1], axis=1), 0)
 
-    def subset(self, windows: np.ndarray) -> Batch:
-        """The ``windows`` of the batch, padded only to the largest of them."""
-        agents = max(int(self.sizes()[windows].max()), 1) if len(windows) else 1
+    def subset(self, windows: np.ndarray, agents: int) -> Batch:
+        """The ``windows`` of the batch, padded only to ``agents`` (at least their largest size)."""
+        agents = max(agents, 1)
         return Batch(self.past[windows, :agents], self.future[windows, :agents], self.robot_past[windows], self.dt)
 
     def chunks(self, overhead: float = CHUNK_OVERHEAD) -> list[Batch]:
@@ -104,7 +109,8 @@ class Batch:
         A loss summed over the chunks and divided by the total count equals the whole batch's mean: padding
         agents are masked out of every attention and every loss term.
         """
-        return [self.subset(windows) for windows in padded_chunks(self.sizes(), overhead)]
+        sizes = self.sizes()
+        return [self.subset(windows, int(sizes[windows].max())) for windows in padded_chunks(sizes, overhead)]
 
 
 class WindowSource:
@@ -148,7 +154,7 @@ class WindowSource:
         start = 0
         while start < len(order):
             widest = int(sizes[order[start]])
-            count = max(1, min(size, max_pairs // max((widest + 1) * widest, 1)))
+            count = max(1, min(size, max_pairs // max(padded_pairs(widest), 1)))
             yield self.batch(rows[order[start : start + count]])
             start += count
 
@@ -166,21 +172,21 @@ class Windows(WindowSource):
         self.scenes, self.history, self.horizon = list(scenes), history, horizon
         self.dt = scenes[0].dt
         index = []
-        for number, scene in enumerate(scenes):
-            finite = np.isfinite(scene.positions).all(axis=2)
+        self._finite = [np.isfinite(scene.positions).all(axis=2) for scene in scenes]  # (steps, agents) each
+        for number, finite in enumerate(self._finite):
             steps = np.flatnonzero((finite[1:] & finite[:-1]).any(axis=1)[: len(finite) - 2]) + 1
             index.append(np.column_stack([np.full(len(steps), number), steps]))
         self.index = np.concatenate(index)
-        self._finite = [np.isfinite(scene.positions).all(axis=2) for scene in scenes]
+
+    def _present(self, row: int) -> np.ndarray:
+        """(agents,) whether each agent of the row's scene is present at the step and the one before."""
+        scene_number, step = self.index[row]
+        finite = self._finite[scene_number]
+        return finite[step - 1] & finite[step]
 
     def sizes(self, rows: np.ndarray) -> np.ndarray:
         """(len(rows),) agents of each window: present at its step and the one before."""
-        out = np.empty(len(rows), dtype=int)
-        for number, row in enumerate(rows):
-            scene_number, step = self.index[row]
-            finite = self._finite[scene_number]
-            out[number] = int((finite[step - 1] & finite[step]).sum())
-        return out
+        return np.array([int(self._present(row).sum()) for row in rows], dtype=int)
 
     def __len__(self) -> int:
         return len(self.index)
@@ -190,7 +196,7 @@ class Windows(WindowSource):
         scene_number, step = self.index[row]
         scene = self.scenes[scene_number]
         positions = scene.positions
-        chosen = np.isfinite(positions[step - 1 : step + 1]).all(axis=(0, 2))
+        chosen = self._present(row)
         first = step - self.history
         past = _rows(positions[:, chosen], first, step + 1)
         future = _rows(positions[:, chosen], step + 1, step + 1 + self.horizon)

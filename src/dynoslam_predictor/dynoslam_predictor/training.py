@@ -91,26 +91,34 @@ class TrainingConfig:
         return NetConfig(model == 'gat', self.hidden, self.pair_hidden, self.head_hidden, features=features)
 
 
-def rollout_loss(net: MotionNet, batch: Batch) -> torch.Tensor:
-    """Mean squared position error of a teacher-free rollout over the batch's future.
-
-    Rolled out in chunks of similar window sizes (``Batch.chunks``; the same mean as one padded batch): an ETH/UCY
-    step takes half the time (``evaluation.CHUNK_OVERHEAD``).
-    """
+def chunked_mean(batch: Batch, terms: Callable[[Batch], tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    """Mean of ``terms(chunk)``'s values where its mask is True, over the batch rolled out in chunks of similar
+    window sizes (``Batch.chunks``): the same mean as one padded batch, in half the time on ETH/UCY batches
+    (``evaluation.CHUNK_OVERHEAD``). NaN when no value counts."""
     total, count = torch.zeros(()), 0
     for part in batch.chunks():
-        future, known = part.target()
-        positions = rollout(net, part.state(), future.shape[2], part.dt)
-        total = total + ((positions - future) ** 2).sum(-1)[known].sum()
+        values, known = terms(part)
+        total = total + values[known].sum()
         count += int(known.sum())
     return total / count if count else total * np.nan
+
+
+def rollout_loss(net: MotionNet, batch: Batch) -> torch.Tensor:
+    """Mean squared position error of a teacher-free rollout over the batch's future."""
+
+    def squared_errors(part: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+        future, known = part.target()
+        positions = rollout(net, part.state(), future.shape[2], part.dt)
+        return ((positions - future) ** 2).sum(-1), known
+
+    return chunked_mean(batch, squared_errors)
 
 
 def gaussian_nll(net: MotionNet, batch: Batch, samples: int, generator: torch.Generator) -> torch.Tensor:
     """NLL of the true positions under the Monte-Carlo forecast of ``samples`` rollouts: centred on the noise-free
     rollout, covariance the samples' second moment about it (``forecast_from_samples``)."""
-    total, count = torch.zeros(()), 0
-    for part in batch.chunks():  # as in ``rollout_loss``
+
+    def nll(part: Batch) -> tuple[torch.Tensor, torch.Tensor]:
         future, known = part.target()
         windows, agents, horizon = future.shape[0], future.shape[1], future.shape[2]
         noise = noise_with_silent_first(horizon, windows, samples + 1, agents, generator)
@@ -126,9 +134,9 @@ def gaussian_nll(net: MotionNet, batch: Batch, samples: int, generator: torch.Ge
             - 2 * cov[..., 0, 1] * error[..., 0] * error[..., 1]
             + cov[..., 0, 0] * error[..., 1] ** 2
         ) / det
-        total = total + (0.5 * (torch.log(det) + quadratic))[known].sum()
-        count += int(known.sum())
-    return total / count if count else total * np.nan
+        return 0.5 * (torch.log(det) + quadratic), known
+
+    return chunked_mean(batch, nll)
 
 
 class EarlyStopping:
