@@ -13,7 +13,7 @@ import pytest
 
 from dynoslam_backend.factors import odometry_increment
 from dynoslam_backend.forecast import cvm_forecast
-from dynoslam_backend.graph import BackendConfig, MotionPrior, VelocityPrior
+from dynoslam_backend.graph import PRIOR_GATE, BackendConfig, MotionPrior, VelocityPrior
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput, StepInput
 from dynoslam_backend.keys import MAX_STEP, is_robot, pedestrian_of
 from dynoslam_backend.slam import DynamicSlam, PedestrianEstimate
@@ -140,6 +140,34 @@ def test_learned_displacement_interface_uses_the_predicted_mean_and_covariance()
     assert lm_rmse(misled, data) > lm_rmse(none, data)  # and a confident wrong one hurts: it is really used
     fallback = run(data, BackendConfig(motion_prior=MotionPrior.LEARNED))  # no predictor: CVM from estimates
     assert lm_rmse(fallback, data) < 1.5 * lm_rmse(none, data)
+
+
+def test_the_innovation_gate_drops_a_confident_wrong_prior_and_keeps_a_right_one() -> None:
+    velocities = np.array([[1.0, 0.0], [0.0, -0.8], [0.5, 0.5]])
+    data = synthetic(60, velocities, seed=5)
+    oracle = {p: VelocityPrior(v, np.eye(2) * 0.05**2, v) for p, v in enumerate(velocities, start=1)}
+    wrong = {p: VelocityPrior(-v.mean, v.covariance, v.mean) for p, v in oracle.items()}
+    config = BackendConfig(motion_prior=MotionPrior.LEARNED, prior_gate=PRIOR_GATE)
+    right_slam, wrong_slam = DynamicSlam(config, tuple(data.robot[0])), DynamicSlam(config, tuple(data.robot[0]))
+    right = [right_slam.update(step, oracle) for step in data.inputs]
+    misled = [wrong_slam.update(step, wrong) for step in data.inputs]
+    none = run(data, BackendConfig(motion_prior=MotionPrior.NONE))
+    priors_used = 3 * (len(data.inputs) - 2)  # every track from its third step on
+    assert right_slam.builder.gated_priors <= 0.03 * priors_used  # a consistent prior passes (99.9 % gate)
+    assert wrong_slam.builder.gated_priors >= 0.5 * priors_used  # 1.4-2 m/s off (0.14-0.2 m a step): mostly dropped
+    assert lm_rmse(right, data) < 0.6 * lm_rmse(none, data)
+    assert lm_rmse(misled, data) < 1.5 * lm_rmse(none, data)  # the CVM guess instead: no worse than a weak prior
+
+
+def test_detection_covariance_is_the_range_along_the_ray_and_the_arc_across() -> None:
+    from dynoslam_backend.graph import detection_covariance
+
+    covariance = detection_covariance(np.pi / 2, 4.0, 0.05, 0.02)  # a ray along +y
+    np.testing.assert_allclose(covariance, np.diag([(4.0 * 0.02) ** 2, 0.05**2]), atol=1e-15)
+    turned = detection_covariance(0.3, 4.0, 0.05, 0.02)
+    np.testing.assert_allclose(np.linalg.eigvalsh(turned), sorted([0.05**2, (4.0 * 0.02) ** 2]), rtol=1e-12)
+    np.testing.assert_allclose(turned @ [np.cos(0.3), np.sin(0.3)], 0.05**2 * np.array([np.cos(0.3), np.sin(0.3)]),
+                               atol=1e-15)
 
 
 def test_tracks_survive_short_misses_with_a_prior_and_end_after_long_ones() -> None:

@@ -77,6 +77,7 @@ def backend_config(p: dict[str, Any]) -> BackendConfig:
         initial_pose_std=tuple(p['initial_pose_std']),
         forecast_acceleration_density=p['forecast_acceleration_density'],
         fallback_velocity_std=p['fallback_velocity_std'],
+        prior_gate=p['prior_gate'],
         landmark_ids=tuple(p['landmark_ids']),
     )
 
@@ -145,6 +146,7 @@ class DynamicSlamNode(Node):
         self.throttle = CauseThrottle(WARN_PERIOD_S)
         self.prior_config = PriorConfig(p['learned_velocity_std'], p['learned_min_velocity_std'])
         self.priors: tuple[int, dict[int, VelocityPrior]] | None = None  # (step stamp they follow, priors)
+        self.gated_priors = 0  # the core's gated learned priors at the last step (a rise is warned about)
         self.predictor = None
         if self.core.config.motion_prior is MotionPrior.LEARNED:
             self.predictor = self.create_client(Predict, p['predictor_service'])
@@ -255,6 +257,11 @@ class DynamicSlamNode(Node):
             return
         for problem in estimate.problems:
             self.warn(f'step {estimate.step} at {estimate.time_ns * 1e-9:.3f} s: {problem}')
+        gated = self.core.builder.gated_priors
+        if gated > self.gated_priors:
+            self.warn(f'{gated} learned priors so far conflicted with their detections (innovation above '
+                      f'{self.params["prior_gate"]}): CVM guess instead for those steps')
+        self.gated_priors = gated
         if not is_finite(estimate):
             self.restart_core(f'non-finite estimate at {estimate.time_ns * 1e-9:.3f} s, not published')
             return

@@ -20,6 +20,8 @@ from dynoslam_backend.keys import position_key, robot_key, velocity_key
 from dynoslam_common.agent_ids import CLUTTER_ID_BASE, LANDMARK_ID_BASE
 from dynoslam_common.forecasts import CVM_ACCELERATION_DENSITY
 
+PRIOR_GATE = 13.82  # the recommended ``BackendConfig.prior_gate``: the chi-square(2) 99.9 % quantile
+
 
 class MotionPrior(enum.Enum):
     """Kinematic prior on pedestrian motion."""
@@ -77,6 +79,21 @@ class BackendConfig:
     forecast_acceleration_density: float = CVM_ACCELERATION_DENSITY  # CVM forecast white-noise q [m^2/s^3]
     relinearize_steps: int = 1  # only the newest steps' linearisation points may still move (online)
     landmark_ids: tuple[int, int] = (LANDMARK_ID_BASE, CLUTTER_ID_BASE)  # [low, high): static landmarks; (0, 0): none
+    prior_gate: float = 0.0
+    """Innovation gate of a learned prior on a detected step (squared Mahalanobis distance; 0: off; recommended:
+    ``PRIOR_GATE``): a prior whose predicted position lies farther than this from the step's detection, under the
+    prior's and the detection's covariances, is replaced by the CVM fallback (``fallback_velocity_std``) for that
+    step (``GraphBuilder.gated_priors`` counts them).
+
+    Why: a learned prior that asserts a wrong motion with a small covariance fights the detections, and through
+    them the robot pose. Measured (``dynoslam evaluate --prior gat_flow --prior-covariance fixed``, test episodes
+    5500-5549, docs/results/backend_gat_flow_fixed_prior*.md): robot RMSE 44 m without the gate, 0.108 m with it
+    (gat_flow's first step is far too loose for a velocity prior: docs/predictor.md). Off by default because it
+    does not help the default prior: for the stochastic GAT with its own covariance the test figures stay within
+    their intervals and on validation episodes under degraded sensing it is slightly worse (docs/predictor.md,
+    "Innovation gate"). The test leaves out the last estimate's own uncertainty, so a consistent prior is gated
+    more often than the nominal 1 in 1000.
+    """
 
 
 @dataclass
@@ -99,6 +116,8 @@ class NewVariables:
     values: gtsam.Values = field(default_factory=gtsam.Values)
     pedestrians: list[int] = field(default_factory=list)  # ids with a position variable at this step
     landmarks: list[int] = field(default_factory=list)  # static landmarks first seen at this step
+    detected: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    """Pedestrian -> its detection's world position (2,) [m] and covariance (2, 2) [m^2] at the predicted pose."""
 
 
 _UNKNOWN_ODOMETRY = OdometryInput(0.0, 0.0, 1.0, 1.0)  # no odometry seen yet: standing, give or take 1 m/s, 1 rad/s
@@ -113,6 +132,7 @@ class GraphBuilder:
         self.last_odometry: OdometryInput | None = None
         self.landmarks: set[int] = set()  # static landmarks with a variable
         self.landmark_history: dict[int, list[tuple[int, float, float, float, float]]] = {}  # see DynamicSlam
+        self.gated_priors = 0  # learned priors replaced by the CVM fallback at the innovation gate, ever
 
     def first_step(
         self, step: int, pose: gtsam.Pose2, covariance: np.ndarray, detections: DetectionsInput
@@ -178,10 +198,11 @@ class GraphBuilder:
                     robot_key(step), key, range_, bearing, range_std, bearing_std, self.config.huber_k
                 )
             )
-            new.values.insert(
-                key, pose.transformFrom(np.array([range_ * math.cos(bearing), range_ * math.sin(bearing)]))
-            )
+            position = pose.transformFrom(np.array([range_ * math.cos(bearing), range_ * math.sin(bearing)]))
+            new.values.insert(key, position)
             new.pedestrians.append(pedestrian)
+            new.detected[pedestrian] = (position, detection_covariance(pose.theta() + bearing, range_, range_std,
+                                                                       bearing_std))
         return set(new.pedestrians)
 
     def _add_motion_prior(
@@ -210,7 +231,12 @@ class GraphBuilder:
         if prior is MotionPrior.CVM:
             self._add_cvm(new, step, dt, track, last_position, previous)
         elif prior is MotionPrior.LEARNED and track.length >= 2:
-            velocity = velocity_priors.get(pedestrian) or self._fallback_velocity(pedestrian, step, dt, previous)
+            velocity = velocity_priors.get(pedestrian)
+            if velocity is not None and detected and not self._passes_gate(velocity, last_position, dt,
+                                                                           new.detected[pedestrian]):
+                self.gated_priors += 1
+                velocity = None
+            velocity = velocity or self._fallback_velocity(pedestrian, step, dt, previous)
             new.factors.add(self._learned_factor(pedestrian, step, dt, velocity, previous))
             _set_prediction(new.values, current, last_position + velocity.mean * dt)
         if not detected:
@@ -256,12 +282,32 @@ class GraphBuilder:
             before, last, current, (velocity.mean - velocity.baseline) * dt, velocity.covariance * dt * dt
         )
 
+    def _passes_gate(
+        self, velocity: VelocityPrior, last_position: np.ndarray, dt: float, detection: tuple[np.ndarray, np.ndarray]
+    ) -> bool:
+        """The prior's predicted position is within ``prior_gate`` of the detection (the innovation test)."""
+        if self.config.prior_gate <= 0.0:
+            return True
+        position, covariance = detection
+        innovation = position - (last_position + velocity.mean * dt)
+        spread = velocity.covariance * dt * dt + covariance
+        return float(innovation @ np.linalg.solve(spread, innovation)) <= self.config.prior_gate
+
     def _fallback_velocity(self, pedestrian: int, step: int, dt: float, previous: gtsam.Values) -> VelocityPrior:
         """CVM from the estimates when the learned prior has nothing for this pedestrian."""
         before = position_key(pedestrian, step - 2)
         last = previous.atPoint2(position_key(pedestrian, step - 1))
         mean = (last - previous.atPoint2(before)) / dt if previous.exists(before) else np.zeros(2)
         return VelocityPrior(mean, np.eye(2) * self.config.fallback_velocity_std**2, mean)
+
+
+def detection_covariance(direction: float, range_: float, range_std: float, bearing_std: float) -> np.ndarray:
+    """Covariance (2, 2) [m^2] of a range-bearing detection's world position, linearised: ``range_std`` along the
+    world ``direction`` [rad] of the ray, ``range_ * bearing_std`` across it (the pose's own uncertainty aside)."""
+    c, s = math.cos(direction), math.sin(direction)
+    along, across = range_std**2, (range_ * bearing_std) ** 2
+    return np.array([[along * c * c + across * s * s, (along - across) * c * s],
+                     [(along - across) * c * s, along * s * s + across * c * c]])
 
 
 def _set_prediction(values: gtsam.Values, key: int, predicted: np.ndarray) -> None:

@@ -114,6 +114,7 @@ class BackendExperiment:
     landmarks: int | None = None  # static posts; None: the scenario's default (8), 0: none
     association: str = 'ids'  # ids: the sensor's; none: no ids, the backend associates (CLEAR-MOT scored)
     prior_covariance: str = 'forecast'  # a learned prior's covariance (``priors.PriorCovariance``)
+    prior_gate: float = 0.0  # innovation gate of a learned prior (``BackendConfig.prior_gate``; 0: off)
 
     @property
     def protocols(self) -> tuple[str, ...]:
@@ -136,7 +137,8 @@ def run_backend(experiment: BackendExperiment) -> tuple[list[EpisodeMetrics], Ba
     )
     prior = MotionPrior.LEARNED if learned else MotionPrior(experiment.prior)
     config = EvaluationConfig(
-        backend=BackendConfig(motion_prior=prior, window_steps=experiment.window, huber_k=experiment.huber),
+        backend=BackendConfig(motion_prior=prior, window_steps=experiment.window, huber_k=experiment.huber,
+                              prior_gate=experiment.prior_gate),
         sensors=sensors,
         num_pedestrians=experiment.pedestrians,
         protocols=experiment.protocols,

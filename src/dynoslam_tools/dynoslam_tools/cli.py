@@ -322,6 +322,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         window=args.window, huber=args.huber, pedestrians=args.pedestrians, field_of_view=args.field_of_view,
         miss_probability=args.miss_probability, workers=args.workers, engine=engine_config(args),
         landmarks=args.landmarks, association=args.association, prior_covariance=args.prior_covariance,
+        prior_gate=args.prior_gate,
     )
     if args.prior in LEARNED_MODELS and args.protocol != 'online':
         print('[dynoslam evaluate] learned priors: online protocol only (the windowed solver has no predictor)')
@@ -585,6 +586,9 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     evaluate.add_argument('--prior-covariance', choices=['forecast', 'fixed'], default='forecast',
                           help="a learned prior's covariance: a stochastic forecast's first step (forecast), or "
                           "the fixed learned velocity std for every model (fixed)")
+    evaluate.add_argument('--prior-gate', type=non_negative_float, default=0.0,
+                          help='innovation gate of a learned prior on detected steps (squared Mahalanobis; 0: off; '
+                          'recommended: dynoslam_backend.graph.PRIOR_GATE, chi-square(2) 99.9 %%)')
     evaluate.add_argument('--data', type=Path, help="episodes of this dataset's test split instead of simulating")
     evaluate.add_argument('--protocol', choices=['windowed', 'online', 'both'], default='both')
     evaluate.add_argument('--window', type=positive_int, default=20, help='window length in steps')
