@@ -255,3 +255,13 @@ def test_the_calibrate_command_records_a_reproducible_command_and_maps_methods(m
     configs = {method: calibrate.fit_config(method) for method in calibrate.METHODS}
     assert [(c.axes, c.context) for c in configs.values()] == [(False, False), (True, False), (False, True),
                                                                 (True, True)]
+
+
+def test_cached_forecast_errors_are_keyed_by_the_weights(tmp_path) -> None:
+    """``--cache`` files of other weights (or another backend: ``estimated.code_fingerprint``) are not reused."""
+    from dynoslam_experiments import forecast_calibration
+
+    (tmp_path / 'gat.pt').write_bytes(b'other weights')
+    shipped = forecast_calibration._cache_key('gat_stochastic', None)
+    assert forecast_calibration._cache_key('gat_stochastic', None) == shipped and len(shipped) == 12
+    assert forecast_calibration._cache_key('gat_stochastic', tmp_path) != shipped

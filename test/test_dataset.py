@@ -232,6 +232,18 @@ def test_estimated_histories_are_the_forecasters_input_with_true_futures(directo
     assert batch.past.shape[0] == 2 and batch.past.shape[2:] == (4, 2)
 
 
+def test_the_estimated_histories_cache_is_keyed_by_the_backend_code(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Windows cut by another backend are not reused: the key changes with the code, not between two calls."""
+    from dynoslam_experiments import estimated
+
+    config = estimated.ExtractionConfig()
+    first = estimated.cache_path(Path('/data'), [1, 2], config)
+    assert estimated.cache_path(Path('/data'), [1, 2], config) == first
+    assert estimated.cache_path(Path('/data'), [1, 3], config) != first
+    monkeypatch.setattr(estimated, 'code_fingerprint', lambda: 'another backend')
+    assert estimated.cache_path(Path('/data'), [1, 2], config) != first
+
+
 def test_train_command_fine_tunes_on_estimated_histories(directory: Path, tmp_path: Path) -> None:
     """``dynoslam train --histories estimated --init DIR``: the init card's configuration, estimated windows."""
     import json

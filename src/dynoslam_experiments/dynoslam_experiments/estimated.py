@@ -122,9 +122,26 @@ def _extract_episode(seed: int, data_dir: Path, config: ExtractionConfig) -> lis
     return episode_windows(load_recording(data_dir, seed, config.sensors(seed)), config)
 
 
+def code_fingerprint() -> str:
+    """SHA-256 of the code that decides the windows: the backend package (its defaults included), this module and
+    the dataset's reader. Part of the cache key, so windows estimated by an older backend are not reused: they were
+    before, and the backend's estimates did change between two runs of the same command (Dec 16-17)."""
+    import dynoslam_backend
+    from dynoslam_experiments import dataset
+
+    files = [*sorted(Path(dynoslam_backend.__file__).parent.glob('*.py')), Path(__file__), Path(dataset.__file__)]
+    digest = hashlib.sha256()
+    for path in files:
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
 def cache_path(data_dir: Path, seeds: Sequence[int], config: ExtractionConfig) -> Path:
-    """Where the windows of ``seeds`` under ``config`` are cached: inside the dataset directory."""
-    key = json.dumps({'seeds': list(seeds), **asdict(config)}, sort_keys=True, default=str)
+    """Where the windows of ``seeds`` under ``config`` are cached: inside the dataset directory, keyed by the seeds,
+    the config and the ``code_fingerprint``."""
+    key = json.dumps({'seeds': list(seeds), **asdict(config), 'code': code_fingerprint()}, sort_keys=True,
+                     default=str)
     return data_dir / 'estimated_histories' / f'{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz'
 
 

@@ -83,13 +83,29 @@ def simulated_errors(
 def _cached_episode(seed: int, model: str, weights: Path | None, samples: int, horizon: int, cache: Path | None):
     if cache is None:
         return episode_errors(seed, model, weights, samples, horizon)
-    path = cache / f'{model}_{samples}_{horizon}_{seed:05d}.npz'
+    path = cache / f'{model}_{samples}_{horizon}_{_cache_key(model, weights)}_{seed:05d}.npz'
     if path.is_file():
         return ForecastErrors.load(path)
     errors = episode_errors(seed, model, weights, samples, horizon)
     path.parent.mkdir(parents=True, exist_ok=True)
     errors.save(path)
     return errors
+
+
+@functools.cache
+def _cache_key(model: str, weights: Path | None) -> str:
+    """Short hash of the model's weights file and the code that cuts the windows (``estimated.code_fingerprint``):
+    errors cached by other weights or another backend are not reused."""
+    import hashlib
+
+    from dynoslam_common.models import ModelName
+    from dynoslam_experiments.estimated import code_fingerprint
+    from dynoslam_predictor.models import WEIGHTS_DIR
+
+    weights_file = (weights or WEIGHTS_DIR) / f'{ModelName.parse(model).network}.pt'
+    digest = hashlib.sha256(code_fingerprint().encode())
+    digest.update(weights_file.read_bytes())
+    return digest.hexdigest()[:12]
 
 
 def scene_errors(
