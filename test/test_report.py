@@ -54,7 +54,7 @@ def test_page_has_every_method_beside_the_paper(report: tuple[Path, ReportResult
     assert page.startswith('# Results') and 'do not edit by hand' in page
     for method in Method:
         assert results.table1[method].summary.episodes == 1
-    assert '| no kinematic factor — paper | 0.388 | 0.485 |' in page
+    assert '| no kinematic factor — paper | 0.388 | 0.485 |' in page and '| flow-matching GAT (gat_flow) |' in page
     assert f'{PAPER_TABLE_I[Method.CVM].pred_rmse_2s:.3f}' in page
     windowed = results.table1[Method.CVM].summary.windowed.robot_rmse.mean
     assert f'| CVM | {windowed:.3f} [' in page
@@ -73,7 +73,8 @@ def test_results_json_and_wall_time(report: tuple[Path, ReportResults]) -> None:
     root, results = report
     stored = json.loads((root / 'docs' / 'results.json').read_text())
     assert stored['settings']['episodes'] == 1 and stored['machine']['cpus'] >= 1
-    assert set(stored['closed_loop'][0]['runs']) == {'none', 'cvm', 'gat', 'gat_stochastic_mean_only', 'gat_stochastic'}
+    assert set(stored['closed_loop'][0]['runs']) == {
+        'none', 'cvm', 'gat', 'gat_stochastic_mean_only', 'gat_stochastic', 'gat_flow'}
     distances = results.table1[Method.GAT_STOCHASTIC].squared_mahalanobis[Horizon.TWO_S]
     assert len(distances) > 10 and min(distances) >= 0.0
     assert len(results.table1[Method.GAT].squared_mahalanobis[Horizon.TWO_S]) == 0  # deterministic: no covariance
@@ -135,3 +136,22 @@ def test_every_page_names_the_shipped_weights_it_used() -> None:
     digest = hashlib.sha256((WEIGHTS_DIR / 'gat.pt').read_bytes()).hexdigest()[:12]
     commit = json.loads((WEIGHTS_DIR / 'gat.json').read_text())['commit'][:7]
     assert f'gat.pt {digest} (card commit {commit})' in weights and 'mlp.pt ' in weights
+
+
+def test_a_method_added_to_reused_sections_keeps_the_other_rows(report: tuple[Path, ReportResults]) -> None:
+    """``--methods gat_flow --reuse``: the flow's rows are the new run's, every other row the earlier run's."""
+    from dynoslam_experiments.report_runs import merge_backend_runs, merge_closed_loop
+
+    _, results = report
+    earlier = {m: r for m, r in results.table1.items() if m is not Method.GAT_FLOW}
+    merged = merge_backend_runs(earlier, {Method.GAT_FLOW: results.table1[Method.GAT_FLOW]})
+    assert list(merged) == list(Method) and all(merged[m] is results.table1[m] for m in Method)
+    table = results.closed_loop[0]
+    without = replace(table, runs={v: r for v, r in table.runs.items() if v is not ClosedLoopVariant.GAT_FLOW})
+    other_crowd = replace(table, crowd=replace(CROWD, pedestrians=4))
+    flow_only = replace(table, runs={ClosedLoopVariant.GAT_FLOW: table.runs[ClosedLoopVariant.GAT_FLOW]})
+    tables = merge_closed_loop([without, other_crowd], [flow_only])
+    assert len(tables) == 1 and list(tables[0].runs) == list(ClosedLoopVariant)
+    assert tables[0].runs[ClosedLoopVariant.CVM] is table.runs[ClosedLoopVariant.CVM]
+    settings = replace(results.settings, methods=(Method.GAT_FLOW,))
+    assert [v for v in ClosedLoopVariant if settings.runs_variant(v)] == [ClosedLoopVariant.GAT_FLOW]

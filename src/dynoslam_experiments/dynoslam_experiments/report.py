@@ -21,10 +21,12 @@ from typing import Any
 from dynoslam_common.parallel import add_engine_arguments, engine_config
 from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
 from dynoslam_experiments.report_page import headline, model_cards, render
+from dynoslam_experiments.report_references import Method
 from dynoslam_experiments.report_runs import (
     CLOSED_LOOP_CROWDS,
     CLOSED_LOOP_PERCEPTIONS,
     SECTIONS,
+    TABLE_METHODS,
     ClosedLoopCrowd,
     ReportResults,
     ReportSettings,
@@ -35,6 +37,8 @@ from dynoslam_experiments.report_runs import (
     ethucy_runs,
     load_results,
     make_figures,
+    merge_backend_runs,
+    merge_closed_loop,
     save_results,
     timed,
 )
@@ -72,6 +76,10 @@ def run_report(settings: ReportSettings, reuse: ReportResults | None = None) -> 
         cost = reuse.cost if Section.COST in kept else cost
         figures = reuse.figures if Section.FIGURES in kept else figures
         ethucy = reuse.ethucy if Section.ETHUCY in kept else ethucy
+        if set(settings.methods) != set(TABLE_METHODS):  # the other methods' rows of a re-run section: reused
+            table1 = merge_backend_runs(reuse.table1, table1) if table1 is not None else table1
+            degraded = merge_backend_runs(reuse.degraded, degraded) if degraded is not None else degraded
+            closed_loop = merge_closed_loop(reuse.closed_loop, closed_loop) if closed_loop is not None else closed_loop
         written = {**{s: t for s, t in reuse.written.items() if s in kept}, **written}
         times = {**{k: v for k, v in reuse.wall_time_s.items() if k != 'total'}, **times}
     results = ReportResults(
@@ -139,6 +147,10 @@ def add_report_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--reuse', type=Path, metavar='RESULTS.json',
                         help='an earlier run\'s results.json: the sections not in --sections come from it, and so do '
                         'its settings (episodes, crowds, seeds); the page says when each section ran')
+    parser.add_argument('--methods', nargs='+', choices=[str(m) for m in TABLE_METHODS],
+                        default=[str(m) for m in TABLE_METHODS],
+                        help='the motion priors / forecasters the backend and closed-loop sections run (default: '
+                        'all); with --reuse the other rows of those sections come from the earlier run')
     parser.add_argument('--json', action='store_true')
 
 
@@ -161,11 +173,13 @@ def run_report_command(args: argparse.Namespace) -> dict[str, Any]:
         sections=tuple(Section(section) for section in args.sections),
         graph_eval=args.graph_eval,
         tracking_eval=tuple(args.tracking_eval),
+        methods=tuple(Method(m) for m in args.methods),
     )
     if reuse is not None:  # the reused sections' settings; what this run decides: sections, inputs, outputs
         settings = replace(reuse.settings, out=settings.out, readme=settings.readme, data=settings.data,
                            workers=settings.workers, engine=settings.engine, sections=settings.sections,
-                           graph_eval=settings.graph_eval, tracking_eval=settings.tracking_eval)
+                           graph_eval=settings.graph_eval, tracking_eval=settings.tracking_eval,
+                           methods=settings.methods)
     results = run_report(settings, reuse)
     print('\n'.join(headline(results)))
     return {'out': str(args.out / 'RESULTS.md'), 'wall_time_s': results.wall_time_s}

@@ -124,14 +124,14 @@ def _backend_table(runs: dict[Method, MethodRun], windowed: bool) -> str:
     header = ['method', 'Robot RMSE', 'LM RMSE (detected)', 'LM RMSE (tracked, undetected)', 'ATE', 'RPE', 'SDE',
               *(f'Pred RMSE {h.label}' for h in HORIZONS)]
     rows = []
-    for method in TABLE_METHODS:
+    for method in (m for m in TABLE_METHODS if m in runs):
         summary = runs[method].summary
         accuracy, forecasts = (
             (summary.windowed, summary.windowed_forecasts) if windowed else (summary.online, summary.online_forecasts)
         )
         prediction = [_cell(None if forecasts is None else forecasts.rmse[h]) for h in HORIZONS]
         rows.append([method.label, *_accuracy_cells(accuracy), *prediction])
-        if windowed:
+        if windowed and method in PAPER_TABLE_I:
             paper = PAPER_TABLE_I[method]
             robot, lm, *rest = (f'{v:.3f}' for v in (paper.robot_rmse, paper.lm_rmse, paper.ate, paper.rpe, paper.sde))
             rows.append([f'{method.label} — paper', robot, lm, '–', *rest, '–', f'{paper.pred_rmse_2s:.3f}'])
@@ -424,7 +424,7 @@ def _cost_table(cost: CostResults, table1: dict[Method, MethodRun] | None) -> st
     generation = f'{cost.generation_ms_per_frame:.1f} (1–15 pedestrians)'
     rows.append([REFERENCE_GENERATION.what, generation, '', '', _reference(REFERENCE_GENERATION)])
     online_references = {Method.CVM: REFERENCE_BACKEND_CV, Method.GAT_STOCHASTIC: REFERENCE_BACKEND_STOCHASTIC_GAT}
-    for method in TABLE_METHODS if table1 else ():
+    for method in (m for m in TABLE_METHODS if table1 and m in table1):
         summary = table1[method].summary
         update, forecast = summary.update_latency_ms, summary.forecast_latency_ms
         if update and forecast:

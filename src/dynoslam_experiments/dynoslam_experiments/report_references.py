@@ -22,6 +22,7 @@ class Method(enum.StrEnum):
     MLP = 'mlp'
     GAT = 'gat'
     GAT_STOCHASTIC = 'gat_stochastic'
+    GAT_FLOW = 'gat_flow'
 
     @property
     def label(self) -> str:
@@ -34,6 +35,7 @@ _LABELS = {
     Method.MLP: 'MLP',
     Method.GAT: 'deterministic GAT',
     Method.GAT_STOCHASTIC: 'stochastic GAT',
+    Method.GAT_FLOW: 'flow-matching GAT (gat_flow)',
 }
 
 

@@ -14,7 +14,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -65,6 +65,7 @@ class ClosedLoopVariant(enum.StrEnum):
     GAT = 'gat'
     GAT_STOCHASTIC_MEAN_ONLY = 'gat_stochastic_mean_only'
     GAT_STOCHASTIC = 'gat_stochastic'
+    GAT_FLOW = 'gat_flow'
 
     @property
     def predictor(self) -> Method:
@@ -142,6 +143,13 @@ class ReportSettings:
     sections: tuple[Section, ...] = SECTIONS
     graph_eval: Path | None = None  # the JSON of ``dynoslam graph-eval --write FILE.md`` (FILE.json): section 4b
     tracking_eval: tuple[Path, ...] = ()  # JSONs of ``dynoslam evaluate --association none --write FILE.md``: 2b
+    methods: tuple[Method, ...] = TABLE_METHODS
+    """The motion priors and forecasters the backend and closed-loop sections run (``--methods``); with ``--reuse``
+    the others' rows come from the earlier run, so a model is added without re-running the rest."""
+
+    def runs_variant(self, variant: ClosedLoopVariant) -> bool:
+        """Whether the closed-loop section runs ``variant`` (its predictor is one of ``methods``)."""
+        return variant.predictor in self.methods
 
 
 @dataclass(frozen=True)
@@ -193,6 +201,23 @@ class ClosedLoopTable:
     perception: str  # 'slam' or 'ground_truth'
     crowd: ClosedLoopCrowd
     runs: dict[ClosedLoopVariant, ClosedLoopRun]
+
+
+def merge_backend_runs(old: dict[Method, MethodRun] | None, new: dict[Method, MethodRun]) -> dict[Method, MethodRun]:
+    """``new``'s rows, and ``old``'s for the methods ``new`` did not run, in the tables' order."""
+    both = {**(old or {}), **new}
+    return {method: both[method] for method in TABLE_METHODS if method in both}
+
+
+def merge_closed_loop(old: list[ClosedLoopTable] | None, new: list[ClosedLoopTable]) -> list[ClosedLoopTable]:
+    """Per perception and crowd, ``new``'s forecasters and ``old``'s others (variant order); ``old``'s tables of
+    other crowds are dropped (the run's crowds decide the section)."""
+    earlier = {(t.perception, t.crowd): t.runs for t in old or []}
+    tables = []
+    for table in new:
+        both = {**earlier.get((table.perception, table.crowd), {}), **table.runs}
+        tables.append(replace(table, runs={v: both[v] for v in ClosedLoopVariant if v in both}))
+    return tables
 
 
 @dataclass(frozen=True)
@@ -258,7 +283,7 @@ def backend_runs(settings: ReportSettings, degraded: bool, times: dict[str, floa
     """Every method on the test episodes; summaries plus the pooled calibration distances."""
     runs = {}
     sensing = DEGRADED_SENSING if degraded else {}
-    for method in TABLE_METHODS:
+    for method in settings.methods:
         experiment = BackendExperiment(
             prior=method.value,
             episodes=settings.episodes,
@@ -280,7 +305,7 @@ def closed_loop_runs(settings: ReportSettings, times: dict[str, float]) -> list[
     for perception in settings.closed_loop_perceptions:
         for crowd in settings.closed_loop_crowds:
             runs = {}
-            for variant in ClosedLoopVariant:
+            for variant in filter(settings.runs_variant, ClosedLoopVariant):
                 experiment = ClosedLoopExperiment(
                     perception=perception,
                     predictor=variant.predictor.value,
