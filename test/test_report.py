@@ -155,3 +155,19 @@ def test_a_method_added_to_reused_sections_keeps_the_other_rows(report: tuple[Pa
     assert tables[0].runs[ClosedLoopVariant.CVM] is table.runs[ClosedLoopVariant.CVM]
     settings = replace(results.settings, methods=(Method.GAT_FLOW,))
     assert [v for v in ClosedLoopVariant if settings.runs_variant(v)] == [ClosedLoopVariant.GAT_FLOW]
+
+
+def test_the_flow_is_discussed_against_the_stochastic_gat(report: tuple[Path, ReportResults]) -> None:
+    from dynoslam_experiments.report_page import flow_against_stochastic
+
+    root, results = report
+    runs = results.table1
+    ratio = (runs[Method.GAT_FLOW].summary.online_forecasts.rmse[Horizon.TWO_S].mean
+             / runs[Method.GAT_STOCHASTIC].summary.online_forecasts.rmse[Horizon.TWO_S].mean)
+    text = flow_against_stochastic(runs)
+    assert text.startswith(f'; against the stochastic GAT: Pred RMSE at 2 s {ratio:.2f} × (')
+    word = text.split('(')[1].split(')')[0]
+    assert word == ('better' if ratio < 0.97 else 'worse' if ratio > 1.03 else 'the same')
+    assert flow_against_stochastic({m: r for m, r in runs.items() if m is not Method.GAT_FLOW}) == ''
+    page = (root / 'docs' / 'RESULTS.md').read_text()
+    assert '**flow-matching GAT (gat_flow), full sensing.**' in page and text in page

@@ -460,6 +460,19 @@ def _check(goal: str, value: float | None, met: Callable[[float], bool], unit: s
     return GoalCheck(goal, shown, met(value))
 
 
+def flow_against_stochastic(runs: dict[Method, MethodRun] | None) -> str:
+    """'; against the stochastic GAT: Pred RMSE at 2 s a ×, LM RMSE b × (worse)' from ``runs``, or ''."""
+    parts = []
+    for name, metric in (('Pred RMSE at 2 s', online_pred_rmse(Horizon.TWO_S)), ('LM RMSE', online_lm_rmse)):
+        flow, stochastic = _mean(runs, Method.GAT_FLOW, metric), _mean(runs, Method.GAT_STOCHASTIC, metric)
+        if flow is None or stochastic is None:
+            return ''
+        ratio = flow / stochastic
+        word = 'better' if ratio < 1 - AGREEMENT_BAND else 'worse' if ratio > 1 + AGREEMENT_BAND else 'the same'
+        parts.append(f'{name} {ratio:.2f} × ({word})')
+    return '; against the stochastic GAT: ' + ', '.join(parts)
+
+
 def prediction_bound(method: Method) -> float:
     """The goal on a learned model's Pred RMSE over CVM's."""
     return GOALS.stochastic_gat_pred_vs_cvm if method is Method.GAT_STOCHASTIC else GOALS.gat_pred_vs_cvm
@@ -629,7 +642,7 @@ def discussion(results: ReportResults) -> list[str]:
                 f'[{robot.low:.3f}, {robot.high:.3f}] where the paper reports {paper:.3f} m{why}'
             )
     for runs, name in ((results.table1, 'full sensing'), (results.degraded, 'degraded sensing')):
-        for method in (Method.GAT, Method.GAT_STOCHASTIC):
+        for method in (Method.GAT, Method.GAT_STOCHASTIC, Method.GAT_FLOW):
             lm = ratio_to_cvm(runs, method, online_lm_rmse)
             pred = ratio_to_cvm(runs, method, online_pred_rmse(Horizon.TWO_S))
             if lm is None or pred is None:
@@ -639,9 +652,11 @@ def discussion(results: ReportResults) -> list[str]:
                 else 'worse than'
             )
             goal = ''
-            if runs is results.table1:  # the goals are on full sensing
+            if runs is results.table1 and method is not Method.GAT_FLOW:  # the goals: full sensing, shipped priors
                 met = prediction_goal(results, method, Horizon.TWO_S).verdict
                 goal = f'; goal ≤ {prediction_bound(method)} × CVM: {met}'
+            if method is Method.GAT_FLOW:
+                goal += flow_against_stochastic(runs)
             lines.append(
                 f'- **{method.label}, {name}.** Pred RMSE at 2 s {pred:.2f} × CVM ({verdict} CVM{goal}); LM RMSE '
                 f'{lm:.2f} × CVM.'
