@@ -171,3 +171,16 @@ def test_the_flow_is_discussed_against_the_stochastic_gat(report: tuple[Path, Re
     assert flow_against_stochastic({m: r for m, r in runs.items() if m is not Method.GAT_FLOW}) == ''
     page = (root / 'docs' / 'RESULTS.md').read_text()
     assert '**flow-matching GAT (gat_flow), full sensing.**' in page and text in page
+
+
+def test_report_with_methods_and_reuse_runs_only_those_rows(report: tuple[Path, ReportResults], tmp_path: Path) -> None:
+    _, results = report
+    settings = replace(results.settings, out=tmp_path, readme=None, sections=(Section.TABLE1,),
+                       methods=(Method.GAT_FLOW,))
+    again = run_report(settings, results)
+    assert list(again.table1) == list(Method)
+    assert all(again.table1[m] is results.table1[m] for m in Method if m is not Method.GAT_FLOW)
+    assert again.table1[Method.GAT_FLOW] is not results.table1[Method.GAT_FLOW]
+    assert again.written['table1'].startswith(results.written['table1'] + '; gat_flow ')
+    assert again.closed_loop == results.closed_loop and 'closed loop slam' not in ' '.join(
+        k for k in again.wall_time_s if k not in results.wall_time_s)

@@ -80,6 +80,10 @@ def run_report(settings: ReportSettings, reuse: ReportResults | None = None) -> 
             table1 = merge_backend_runs(reuse.table1, table1) if table1 is not None else table1
             degraded = merge_backend_runs(reuse.degraded, degraded) if degraded is not None else degraded
             closed_loop = merge_closed_loop(reuse.closed_loop, closed_loop) if closed_loop is not None else closed_loop
+            names = ', '.join(settings.methods)
+            for section in (Section.TABLE1, Section.DEGRADED, Section.CLOSED_LOOP):
+                if section in sections and section in reuse.written:  # when the other rows ran, and these
+                    written[section] = f'{reuse.written[section]}; {names} {now}'
         written = {**{s: t for s, t in reuse.written.items() if s in kept}, **written}
         times = {**{k: v for k, v in reuse.wall_time_s.items() if k != 'total'}, **times}
     results = ReportResults(
