@@ -52,3 +52,25 @@ def test_learned_priors_match_the_in_process_forecaster_and_survive_a_dead_predi
     assert backend.priors[0] < from_stamp(probe.poses[-1].header.stamp)  # no answer since the predictor died
     assert len(probe.poses) == len(sweeps) and backend.forecast_pubs == ()  # forecasts are the predictor's
     assert 0 < len(probe.predictions) <= 16 and {p.model for p in probe.predictions} == {'cvm'}
+
+
+def test_the_node_warns_when_its_gate_replaces_confident_wrong_priors(ros_context) -> None:
+    """With ``prior_gate`` set, priors 5 m/s off with a 0.01 m/s sigma get the CVM guess, and the node says so."""
+    from dynoslam_backend import messages
+    from dynoslam_backend.graph import PRIOR_GATE, VelocityPrior
+    from dynoslam_backend.inputs import StepInput
+
+    backend = make_backend(ros_context, **LEARNED, prior_gate=PRIOR_GATE)
+    warned: list[str] = []
+    backend.warn = lambda text, cause=None: warned.append(text)
+    parameters = node_parameters(**LEARNED)
+    for sweep in simulated_sweeps(seed=4, num_pedestrians=6, ticks=12):
+        odometry = None if sweep.odometry is None else messages.odometry_input(
+            sweep.odometry, parameters['fallback_odom_speed_std'], parameters['fallback_odom_angular_speed_std'])
+        detections = messages.detections_input(sweep.detections)
+        wrong = {int(p): VelocityPrior(np.array([5.0, 0.0]), np.eye(2) * 0.01**2, np.zeros(2)) for p in detections.ids}
+        backend.run_step(StepInput(from_stamp(sweep.detections.header.stamp), odometry, detections), wrong)
+    gated = backend.core.builder.gated_priors
+    assert gated > 0 and backend.gated_priors == gated
+    assert any(f'{PRIOR_GATE}): CVM guess instead' in text and 'conflicted with their detections' in text
+               for text in warned)
