@@ -118,7 +118,7 @@ def test_reuse_reruns_one_section_and_keeps_the_others(report: tuple[Path, Repor
     assert set(again.written) == {Section.TABLE1, Section.CLOSED_LOOP, Section.FIGURES, Section.COST}
     assert again.written[Section.TABLE1] == '2026-01-01 00:00 UTC' != again.written[Section.COST]
     page = (tmp_path / 'RESULTS.md').read_text()
-    assert 'Sections were run at different times' in page and 'table1 2026-01-01 00:00 UTC' in page
+    assert 'Sections were run at different times' in page and '\n- table1: 2026-01-01 00:00 UTC\n' in page
     assert '## 6. Cost' in page and '## 4. Closed loop on held-out seeds' in page
     assert 'figures/closed_loop.png' in page
     assert again.wall_time_s['total'] == pytest.approx(sum(v for k, v in again.wall_time_s.items() if k != 'total'))

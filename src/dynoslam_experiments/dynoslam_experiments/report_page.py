@@ -772,8 +772,9 @@ def _section_times(results: ReportResults) -> list[str]:
     """A line saying when each section ran, when they did not all run in one go (``dynoslam report --reuse``)."""
     if len(set(results.written.values())) < 2:
         return []
-    runs = '; '.join(f'{section.value} {stamp}' for section, stamp in sorted(results.written.items()))
-    return [f'Sections were run at different times (`--reuse`), with the same settings: {runs}.', '']
+    runs = [f'- {section.value}: {stamp}' for section, stamp in sorted(results.written.items())]
+    return ['Sections were run at different times (`--reuse`), with the same settings (a section whose rows ran '
+            'apart, `--methods`, lists each run):', '', *runs, '']
 
 
 def render(results: ReportResults, figures: Sequence[FigureFile], cards: Sequence[ModelCard], written: str) -> str:
