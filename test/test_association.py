@@ -229,3 +229,34 @@ def test_clear_mot_objects_are_the_pedestrians_in_view_and_misses_in_view_are_br
     # 10 and 20 missed by the sensor: 10 bridged (in view), 20 not (behind); 30 detected but not known to move
     assert list(_reported(np.zeros(3), tracks, set(), {10, 20}, front)) == [10]
     assert list(_reported(np.zeros(3), tracks, {20}, {10, 20}, front)) == [10, 20]
+
+
+def test_the_predicted_pose_covariance_is_the_monte_carlo_one_at_any_heading() -> None:
+    """First-order propagation of the last pose's map-frame covariance and the twist noise through the
+    composition, checked against sampled poses (the speed's noise lies along the heading, not along map x)."""
+    import gtsam
+
+    from dynoslam_backend.association import predict_pose
+    from dynoslam_backend.factors import odometry_increment
+    from dynoslam_backend.inputs import OdometryInput
+
+    rng = np.random.default_rng(3)
+    pose = np.array([1.0, -2.0, np.pi / 2])  # heading north
+    covariance = np.diag([0.02, 0.01, 0.003]) ** 2
+    covariance[0, 2] = covariance[2, 0] = 0.5 * 0.02 * 0.003
+    odometry, dt, count = OdometryInput(1.2, 0.4, 0.3, 0.2), 0.5, 40_000
+    mean, predicted = predict_pose(pose, covariance, odometry, dt)
+    starts = rng.multivariate_normal(pose, covariance, count)
+    speeds = rng.normal(odometry.speed, odometry.speed_std, count)
+    turns = rng.normal(odometry.angular_speed, odometry.angular_speed_std, count)
+    moved = np.array([
+        (lambda q: [q.x(), q.y(), q.theta()])(gtsam.Pose2(*start).compose(
+            odometry_increment(OdometryInput(v, w, 0.0, 0.0), dt)))
+        for start, v, w in zip(starts, speeds, turns, strict=True)
+    ])
+    np.testing.assert_allclose(moved.mean(axis=0), mean, atol=3e-3)
+    sampled = np.cov(moved.T)
+    np.testing.assert_allclose(np.diag(predicted), np.diag(sampled), rtol=0.05)
+    scale = np.sqrt(np.outer(np.diag(sampled), np.diag(sampled)))
+    assert np.all(np.abs(predicted - sampled) / scale < 0.05)  # every entry, as a correlation, within 0.05
+    assert predicted[0, 0] < 0.1 * predicted[1, 1]  # the speed's noise lies along the heading: map y, not x

@@ -47,11 +47,10 @@ import gtsam
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from dynoslam_backend.factors import odometry_increment
+from dynoslam_backend.factors import CHI2_2DOF_999, odometry_covariance, odometry_increment
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput
 from dynoslam_common.agent_ids import LANDMARK_ID_BASE, TRACK_ID_BASE
 
-CHI2_2DOF_999 = 13.8155  # 99.9 % quantile of chi-square with 2 dof
 _INFEASIBLE = 1e9
 
 
@@ -355,14 +354,28 @@ def velocity_statistic(points: list[tuple[float, np.ndarray, np.ndarray]]) -> fl
 
 
 def predict_pose(
-    pose: np.ndarray, covariance: np.ndarray, odometry: OdometryInput | None, dt: float
+    pose: np.ndarray, covariance: np.ndarray, odometry: OdometryInput | None, dt: float, lateral_std: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The robot pose at the next sweep from the last estimate and the odometry (its covariance grown by the
-    odometry's noise over ``dt``), where the sweep's detections are put for the association."""
+    """The robot pose at the next sweep from the last estimate and the odometry, where the sweep's detections are
+    put for the association, and its map-frame covariance (x, y, yaw) propagated to first order:
+    F covariance F^T + G Q G^T, with F the composition's Jacobian in the previous pose (the heading's error swings
+    the increment), Q the increment's noise in its own frame (``factors.odometry_covariance``, ``lateral_std`` as
+    the graph's odometry factor has it) and G = blockdiag(R(new heading), 1) taking it to the map frame.
+
+    Before, the twist's variances were added to the map-frame diagonal as they are: right only while the robot
+    heads along the map's x axis (heading north, its speed noise landed across its path), and without the
+    heading's share."""
     if odometry is None:
         return np.asarray(pose, dtype=float), np.asarray(covariance, dtype=float)
-    moved = gtsam.Pose2(*pose).compose(odometry_increment(odometry, dt))
-    grown = np.asarray(covariance, dtype=float) + np.diag(
-        [(odometry.speed_std * dt) ** 2, 0.0, (odometry.angular_speed_std * dt) ** 2]
-    )
-    return np.array([moved.x(), moved.y(), moved.theta()]), grown
+    increment = odometry_increment(odometry, dt)
+    moved = gtsam.Pose2(*pose).compose(increment)
+    cos, sin = math.cos(pose[2]), math.sin(pose[2])
+    previous = np.eye(3)
+    previous[0, 2] = -sin * increment.x() - cos * increment.y()
+    previous[1, 2] = cos * increment.x() - sin * increment.y()
+    to_map = np.eye(3)
+    to_map[:2, :2] = [[math.cos(moved.theta()), -math.sin(moved.theta())],
+                      [math.sin(moved.theta()), math.cos(moved.theta())]]
+    noise = odometry_covariance(odometry, dt, lateral_std)
+    grown = previous @ np.asarray(covariance, dtype=float) @ previous.T + to_map @ noise @ to_map.T
+    return np.array([moved.x(), moved.y(), moved.theta()]), 0.5 * (grown + grown.T)

@@ -23,6 +23,7 @@ from dynoslam_backend.inputs import OdometryInput
 from dynoslam_backend.keys import dimension
 
 _ZERO2 = np.zeros(2)
+CHI2_2DOF_999 = 13.8155  # 99.9 % quantile of chi-square with 2 dof (the association's and the prior's gates)
 
 
 def pose_prior(key: int, pose: gtsam.Pose2, covariance: np.ndarray) -> gtsam.PriorFactorPose2:

@@ -20,7 +20,7 @@ from dynoslam_backend.keys import position_key, robot_key, velocity_key
 from dynoslam_common.agent_ids import CLUTTER_ID_BASE, LANDMARK_ID_BASE
 from dynoslam_common.forecasts import CVM_ACCELERATION_DENSITY
 
-PRIOR_GATE = 13.82  # the recommended ``BackendConfig.prior_gate``: the chi-square(2) 99.9 % quantile
+PRIOR_GATE = factors.CHI2_2DOF_999  # the recommended ``BackendConfig.prior_gate``
 
 
 class MotionPrior(enum.Enum):

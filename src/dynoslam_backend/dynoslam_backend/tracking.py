@@ -79,6 +79,7 @@ class SweepTracker:
                 map_frame_covariance(self.last.robot_pose, self.last.robot_covariance),
                 step_input.odometry,
                 dt,
+                slam.config.odometry_lateral_std,
             )
         association = self.associator.associate(detections, pose, covariance, dt)
         self._count_ids(association)
