@@ -90,6 +90,29 @@ def test_git_state_is_dirty_only_when_a_tracked_file_is_modified(tmp_path: Path)
     assert git_state(tmp_path) == provenance.GitState(head, True, ('code.py',))
 
 
+def test_freshly_written_weights_do_not_make_a_training_tree_dirty(tmp_path: Path) -> None:
+    """Another run's weights beside a training (``outputs``) are not its code; a modified code file still is."""
+    def git(*argv: str) -> None:
+        subprocess.run(['git', '-c', 'user.name=t', '-c', 'user.email=t@t', *argv], cwd=tmp_path, check=True,
+                       capture_output=True)
+
+    git('init', '-q')
+    (tmp_path / 'weights').mkdir()
+    for name, text in (('code.py', 'x = 1\n'), ('weights/other_fold.pt', 'w1')):
+        (tmp_path / name).write_text(text)
+    git('add', '.')
+    git('commit', '-q', '-m', 'code and weights')
+    (tmp_path / 'weights' / 'other_fold.pt').write_text('w2')  # another fold's training saved its weights
+    assert git_state(tmp_path).dirty is True
+    assert git_state(tmp_path, outputs=('weights/',)).dirty is False
+    (tmp_path / 'code.py').write_text('x = 2\n')
+    assert git_state(tmp_path, outputs=('weights/',)) == provenance.GitState(
+        git_state(tmp_path).commit, True, ('code.py',))
+    shipped = ('src/dynoslam_predictor/dynoslam_predictor/weights/',)
+    assert provenance.outputs_of(provenance.PACKAGE_DIR / 'weights') == shipped
+    assert provenance.outputs_of(Path('/elsewhere/weights')) == ()
+
+
 def test_a_card_records_a_modified_tree(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
     """Training from a checkout with a modified tracked file writes ``dirty: true`` and that checkout's HEAD."""
     subprocess.run(['git', 'init', '-q'], cwd=tmp_path, check=True)

@@ -44,11 +44,12 @@ from dynoslam_common.models import ModelName
 from dynoslam_predictor.evaluation import WindowSource
 from dynoslam_predictor.features import Frames, Pairs, SceneState, state_from_positions
 from dynoslam_predictor.interface import ForecastBatch, History
-from dynoslam_predictor.models import GatPredictor, check_dt, forecast_from_samples, history_past
+from dynoslam_predictor.models import WEIGHTS_DIR, GatPredictor, check_dt, forecast_from_samples, history_past
 from dynoslam_predictor.network import MotionNet, NetConfig, rollout
 from dynoslam_predictor.provenance import (
     deterministic_torch,
     git_state,
+    outputs_of,
     stream_seed,
     training_provenance,
     weights_sha256,
@@ -444,7 +445,7 @@ def train_flow(
     if abs(train.dt - encoder_card['dt']) > 1e-6 or train.horizon < flow_config.horizon:
         raise ValueError(f'windows of dt {train.dt} s, horizon {train.horizon}: the encoder needs dt '
                          f'{encoder_card["dt"]} s and the flow {flow_config.horizon} steps')
-    start, code = time.monotonic(), git_state()
+    start, code = time.monotonic(), git_state(outputs=outputs_of(WEIGHTS_DIR))
     with deterministic_torch(threads):
         net = new_flow_net(NetConfig.from_dict(encoder_card['network']), encoder_state, flow_config, seed)
         train_rows, val_rows = train.spread(config.train_windows), val.spread(config.val_windows)

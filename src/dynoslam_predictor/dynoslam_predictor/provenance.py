@@ -50,9 +50,14 @@ def _git(directory: Path, *arguments: str) -> str | None:
     return result.stdout
 
 
-def git_state(directory: Path | None = None) -> GitState:
+def git_state(directory: Path | None = None, outputs: tuple[str, ...] = ()) -> GitState:
     """HEAD of the repository holding ``directory`` (default: this package's) and whether a tracked file is
-    modified (read-only)."""
+    modified (read-only), not counting the files under ``outputs`` (path prefixes from the repository's root).
+
+    ``outputs``: a training run passes the weights directory (``outputs_of(WEIGHTS_DIR)``). Weights and cards are what
+    trainings write, not what they read (an ``--init``'s weights are recorded by hash), so another fold's freshly
+    saved weights beside this run no longer mark its card as trained on a modified tree: they did (Dec 17, the
+    ETH/UCY folds trained two at a time)."""
     directory = directory or PACKAGE_DIR
     commit = _git(directory, 'rev-parse', 'HEAD')
     if commit is None:
@@ -60,8 +65,17 @@ def git_state(directory: Path | None = None) -> GitState:
     status = _git(directory, 'status', '--porcelain', '--untracked-files=no')
     if status is None:
         return GitState(commit.strip(), None)
-    modified = tuple(line[3:] for line in status.splitlines() if line.strip())
+    modified = tuple(
+        line[3:] for line in status.splitlines() if line.strip() and not line[3:].startswith(outputs)
+    )
     return GitState(commit.strip(), bool(modified), modified[:MODIFIED_LISTED])
+
+
+def outputs_of(*directories: Path) -> tuple[str, ...]:
+    """``git_state``'s ``outputs`` for ``directories``: their paths from the repository's root, with a slash (the
+    directories outside the repository are left out: git does not report them)."""
+    relative = (repository_relative(directory) for directory in directories)
+    return tuple(f'{path.rstrip("/")}/' for path in relative if not Path(path).is_absolute())
 
 
 def repository_root(directory: Path | None = None) -> Path | None:

@@ -34,11 +34,12 @@ from dynoslam_predictor.evaluation import (
 )
 from dynoslam_predictor.features import FeatureConfig
 from dynoslam_predictor.interface import Trajectories
-from dynoslam_predictor.models import LearnedPredictor, predictor_from_state
+from dynoslam_predictor.models import WEIGHTS_DIR, LearnedPredictor, predictor_from_state
 from dynoslam_predictor.network import NOISE_ROWS, MotionNet, NetConfig, noise_with_silent_first, rollout
 from dynoslam_predictor.provenance import (
     deterministic_torch,
     git_state,
+    outputs_of,
     stream_seed,
     training_provenance,
     weights_sha256,
@@ -352,7 +353,7 @@ def train(
     """
     config = config or TrainingConfig()
     start = time.monotonic()
-    code = git_state()
+    code = git_state(outputs=outputs_of(WEIGHTS_DIR))  # other runs' fresh weights are not this run's code
     with deterministic_torch(threads):
         trainer = Trainer(model, train, val, seed, config, progress, initial_state)
         log = trainer.fit_mean()
