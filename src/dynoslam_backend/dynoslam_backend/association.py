@@ -49,6 +49,7 @@ from scipy.optimize import linear_sum_assignment
 
 from dynoslam_backend.factors import CHI2_2DOF_999, odometry_covariance, odometry_increment
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput
+from dynoslam_backend.slam import map_frame_covariance
 from dynoslam_common.agent_ids import LANDMARK_ID_BASE, TRACK_ID_BASE
 
 _INFEASIBLE = 1e9
@@ -360,7 +361,7 @@ def predict_pose(
     put for the association, and its map-frame covariance (x, y, yaw) propagated to first order:
     F covariance F^T + G Q G^T, with F the composition's Jacobian in the previous pose (the heading's error swings
     the increment), Q the increment's noise in its own frame (``factors.odometry_covariance``, ``lateral_std`` as
-    the graph's odometry factor has it) and G = blockdiag(R(new heading), 1) taking it to the map frame.
+    the graph's odometry factor has it) taken to the map frame at the new heading (``slam.map_frame_covariance``).
 
     Before, the twist's variances were added to the map-frame diagonal as they are: right only while the robot
     heads along the map's x axis (heading north, its speed noise landed across its path), and without the
@@ -373,9 +374,7 @@ def predict_pose(
     previous = np.eye(3)
     previous[0, 2] = -sin * increment.x() - cos * increment.y()
     previous[1, 2] = cos * increment.x() - sin * increment.y()
-    to_map = np.eye(3)
-    to_map[:2, :2] = [[math.cos(moved.theta()), -math.sin(moved.theta())],
-                      [math.sin(moved.theta()), math.cos(moved.theta())]]
-    noise = odometry_covariance(odometry, dt, lateral_std)
-    grown = previous @ np.asarray(covariance, dtype=float) @ previous.T + to_map @ noise @ to_map.T
-    return np.array([moved.x(), moved.y(), moved.theta()]), 0.5 * (grown + grown.T)
+    predicted = np.array([moved.x(), moved.y(), moved.theta()])
+    noise = map_frame_covariance(predicted, odometry_covariance(odometry, dt, lateral_std))
+    grown = previous @ np.asarray(covariance, dtype=float) @ previous.T + noise
+    return predicted, 0.5 * (grown + grown.T)

@@ -117,7 +117,8 @@ class NewVariables:
     pedestrians: list[int] = field(default_factory=list)  # ids with a position variable at this step
     landmarks: list[int] = field(default_factory=list)  # static landmarks first seen at this step
     detected: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
-    """Pedestrian -> its detection's world position (2,) [m] and covariance (2, 2) [m^2] at the predicted pose."""
+    """Pedestrian -> its detection's world position (2,) [m] and covariance (2, 2) [m^2] at the predicted pose: the
+    innovation gate's input, kept only while the gate is on (``BackendConfig.prior_gate``)."""
 
 
 _UNKNOWN_ODOMETRY = OdometryInput(0.0, 0.0, 1.0, 1.0)  # no odometry seen yet: standing, give or take 1 m/s, 1 rad/s
@@ -201,8 +202,9 @@ class GraphBuilder:
             position = pose.transformFrom(np.array([range_ * math.cos(bearing), range_ * math.sin(bearing)]))
             new.values.insert(key, position)
             new.pedestrians.append(pedestrian)
-            new.detected[pedestrian] = (position, detection_covariance(pose.theta() + bearing, range_, range_std,
-                                                                       bearing_std))
+            if self.config.prior_gate > 0.0:  # not per detection and step when nothing reads it
+                covariance = detection_covariance(pose.theta() + bearing, range_, range_std, bearing_std)
+                new.detected[pedestrian] = (position, covariance)
         return set(new.pedestrians)
 
     def _add_motion_prior(
@@ -232,8 +234,9 @@ class GraphBuilder:
             self._add_cvm(new, step, dt, track, last_position, previous)
         elif prior is MotionPrior.LEARNED and track.length >= 2:
             velocity = velocity_priors.get(pedestrian)
-            if velocity is not None and detected and not self._passes_gate(velocity, last_position, dt,
-                                                                           new.detected[pedestrian]):
+            detection = new.detected.get(pedestrian)  # only with the gate on
+            if velocity is not None and detection is not None and not self._passes_gate(velocity, last_position, dt,
+                                                                                         detection):
                 self.gated_priors += 1
                 velocity = None
             velocity = velocity or self._fallback_velocity(pedestrian, step, dt, previous)
@@ -286,8 +289,6 @@ class GraphBuilder:
         self, velocity: VelocityPrior, last_position: np.ndarray, dt: float, detection: tuple[np.ndarray, np.ndarray]
     ) -> bool:
         """The prior's predicted position is within ``prior_gate`` of the detection (the innovation test)."""
-        if self.config.prior_gate <= 0.0:
-            return True
         position, covariance = detection
         innovation = position - (last_position + velocity.mean * dt)
         spread = velocity.covariance * dt * dt + covariance

@@ -11,6 +11,7 @@ error of every track with a known true future is kept. ETH/UCY: every window of 
 from __future__ import annotations
 
 import functools
+import hashlib
 import logging
 import sys
 import tempfile
@@ -96,8 +97,6 @@ def _cached_episode(seed: int, model: str, weights: Path | None, samples: int, h
 def _cache_key(model: str, weights: Path | None) -> str:
     """Short hash of the model's weights file and the code that cuts the windows (``estimated.code_fingerprint``):
     errors cached by other weights or another backend are not reused."""
-    import hashlib
-
     from dynoslam_common.models import ModelName
     from dynoslam_experiments.estimated import code_fingerprint
     from dynoslam_predictor.models import WEIGHTS_DIR
