@@ -3,13 +3,21 @@ rounding, the lean torch one (every Monte-Carlo forecast) bitwise."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
 
 from dynoslam_experiments.bench_predictor import synthetic_history
 from dynoslam_predictor.features import FeatureConfig, state_from_positions
-from dynoslam_predictor.inference import NumpyRollout, TorchRollout, lean_rollout
+from dynoslam_predictor.inference import (
+    MIN_GROUPS_PER_WORKER,
+    NumpyRollout,
+    TorchRollout,
+    lean_rollout,
+    parallel_chunks,
+)
 from dynoslam_predictor.models import forecast_from_samples, history_past, load_predictor
 from dynoslam_predictor.network import MotionNet, NetConfig, noise_with_silent_first, rollout
 from dynoslam_predictor.service import walking_history
@@ -120,3 +128,36 @@ def test_the_stochastic_forecast_is_bitwise_the_reference_path() -> None:
     np.testing.assert_array_equal(forecast.means, expected.means)
     np.testing.assert_array_equal(forecast.covariances, covariances)
     np.testing.assert_array_equal(forecast.samples, expected.samples)
+
+
+def test_parallel_chunks_share_the_copies_only_where_each_share_is_worth_a_thread() -> None:
+    assert parallel_chunks(33, 1) == [(0, 33)]
+    assert parallel_chunks(33, 2) == [(0, 16), (16, 33)]  # the default forecast: 16 + 17 copies
+    assert parallel_chunks(2 * MIN_GROUPS_PER_WORKER, 2) == [(0, MIN_GROUPS_PER_WORKER), (8, 16)]
+    assert parallel_chunks(2 * MIN_GROUPS_PER_WORKER - 1, 2) == [(0, 15)]  # a share under 8 copies: one thread
+    assert parallel_chunks(33, 8) == [(0, 8), (8, 16), (16, 25), (25, 33)]  # at most 33 // 8 shares
+    for groups, workers in ((1, 2), (40, 3), (97, 5)):
+        chunks = parallel_chunks(groups, workers)
+        assert chunks[0][0] == 0 and chunks[-1][1] == groups
+        assert all(a[1] == b[0] for a, b in itertools.pairwise(chunks))  # contiguous, in order
+    with pytest.raises(ValueError, match='workers'):
+        TorchRollout(load_predictor('gat').net, workers=0)
+
+
+def test_two_workers_forecast_what_one_does_to_float_rounding() -> None:
+    """The default forecast with its 33 scene copies on two threads: each thread's share is the same rollout of
+    the same noise, so the means, samples and covariances agree with the one-thread forecast to float32
+    rounding (a matrix product over fewer columns may round differently), and come back in the same order."""
+    history = synthetic_history(15, 5)
+    history.positions[:3, :4] = np.nan  # late starters, as in a crowd
+    one, two = (load_predictor('gat_stochastic', workers=workers) for workers in (1, 2))
+    assert two.torch_engine.workers == 2 and one.torch_engine.workers == 1
+    expected, forecast = (predictor.predict(history, 20, 32, seed=4) for predictor in (one, two))
+    # float32 rounding fed back through 20 steps of attention: ~3e-4 m at most on this scene
+    np.testing.assert_allclose(forecast.samples, expected.samples, atol=2e-3)
+    np.testing.assert_allclose(forecast.means, expected.means, atol=1e-4)
+    np.testing.assert_allclose(forecast.covariances, expected.covariances, atol=1e-3)
+    spread = np.abs(expected.samples - expected.means).max()
+    assert spread > 0.1  # the samples differ from the mean: the noise reached both shares
+    shares = two.predict(history, 20, 8, seed=4)  # 9 copies: one share, the caller's thread, bitwise
+    np.testing.assert_array_equal(shares.samples, one.predict(history, 20, 8, seed=4).samples)

@@ -171,3 +171,17 @@ def test_the_node_serves_the_flow_head_with_its_encoders_history(ros_context) ->
         assert node.buffer.length == load_predictor('gat').net.config.features.history + 1
     finally:
         node.destroy_node()
+
+
+def test_forecast_workers_reach_the_rollout_and_a_bad_count_is_refused(ros_context) -> None:
+    """``forecast_workers`` 2 shares the stochastic GAT's copies among two threads; 0 is refused with the reason."""
+    node = MotionPredictorNode(
+        context=ros_context,
+        parameter_overrides=[Parameter('model', value='gat_stochastic'), Parameter('forecast_workers', value=2)],
+    )
+    try:
+        assert node.core.predictor.torch_engine.workers == 2
+    finally:
+        node.destroy_node()
+    with pytest.raises(ValueError, match='forecast_workers must be >= 1, got 0'):
+        MotionPredictorNode(context=ros_context, parameter_overrides=[Parameter('forecast_workers', value=0)])

@@ -41,3 +41,35 @@ def latency(predictor: Predictor, history: History, steps: int, samples: int, re
         'p95_ms': float(np.percentile(times, 95)),
         'max_ms': float(np.max(times)),
     }
+
+
+def interleaved_latency(
+    predictors: dict[str, Predictor], history: History, steps: int, samples: int, seconds: float,
+    period: float = 0.1,
+) -> dict[str, dict[str, float]]:
+    """Median, p95 and max wall time [ms] of each predictor's forecasts, taken in turns for ``seconds``.
+
+    For comparing settings under a load that changes (a node graph starting, driving, stopping): one forecast of
+    each per ``period`` (the node's 10 Hz), their order alternating, so every setting sees the same load.
+    """
+    names = list(predictors)
+    for name in names:  # warm-up, as ``latency``
+        for seed in range(2):
+            predictors[name].predict(history, steps, samples, seed)
+    times: dict[str, list[float]] = {name: [] for name in names}
+    end, turn = time.monotonic() + seconds, 0
+    while time.monotonic() < end:
+        started_turn = time.monotonic()
+        for name in names if turn % 2 == 0 else names[::-1]:
+            start = time.perf_counter()
+            predictors[name].predict(history, steps, samples, turn)
+            times[name].append(1e3 * (time.perf_counter() - start))
+        turn += 1
+        time.sleep(max(0.0, period - (time.monotonic() - started_turn)))
+    return {
+        name: {
+            'median_ms': float(np.median(t)), 'p95_ms': float(np.percentile(t, 95)), 'max_ms': float(np.max(t)),
+            'forecasts': len(t),
+        }
+        for name, t in times.items()
+    }

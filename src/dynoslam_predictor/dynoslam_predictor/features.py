@@ -63,6 +63,18 @@ class SceneState:
             robot_present=self.robot_present,
         )
 
+    def groups(self, start: int, stop: int) -> SceneState:
+        """Groups ``start`` to ``stop`` (exclusive) alone: a share of the Monte-Carlo copies for another thread."""
+        return SceneState(
+            velocities=self.velocities[:, :, start:stop],
+            valid=self.valid[:, start:stop],
+            positions=self.positions[:, start:stop],
+            present=self.present[start:stop],
+            robot_position=self.robot_position[:, start:stop],
+            robot_velocity=self.robot_velocity[:, start:stop],
+            robot_present=self.robot_present[start:stop],
+        )
+
     def repeated(self, count: int) -> SceneState:
         """``count`` copies of every group (Monte-Carlo samples), group-major."""
 

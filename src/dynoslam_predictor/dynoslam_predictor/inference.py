@@ -12,8 +12,10 @@ operations on buffers made once, run as TorchScript) and keeps torch's kernels, 
 
 from __future__ import annotations
 
+import itertools
 import warnings
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -184,8 +186,12 @@ class TorchRollout:
     start-up), the same function runs in Python, with the same result (``scripted`` tells which).
     """
 
-    def __init__(self, net: MotionNet) -> None:
+    def __init__(self, net: MotionNet, workers: int = 1) -> None:
+        if workers < 1:
+            raise ValueError(f'workers must be >= 1, got {workers}')
         self.config = net.config
+        self.workers = workers  # threads the scene copies are shared among (parallel_chunks)
+        self._pool = ThreadPoolExecutor(workers - 1, thread_name_prefix='rollout') if workers > 1 else None
 
         def layers(modules: list[nn.Module]) -> list[tuple[Tensor, Tensor]]:
             return [(m.weight.detach(), m.bias.detach()[:, None]) for m in modules if isinstance(m, nn.Linear)]
@@ -202,7 +208,32 @@ class TorchRollout:
     def __call__(
         self, state: SceneState, horizon: int, dt: float, noise: Tensor | None = None, noise_scale: float = 1.0
     ) -> Tensor:
-        """As ``network.rollout(net, state, horizon, dt, noise, noise_scale)``: positions (G, A, T, 2)."""
+        """As ``network.rollout(net, state, horizon, dt, noise, noise_scale)``: positions (G, A, T, 2).
+
+        With ``workers`` > 1 the groups (scene copies) are shared among that many threads (``parallel_chunks``),
+        each a rollout of its own share: the same arithmetic per group, but a matrix product over fewer columns
+        may round differently, so the result equals ``network.rollout`` to float32 rounding, not bitwise.
+        """
+        chunks = parallel_chunks(state.present.shape[0], self.workers)
+        if len(chunks) == 1 or self._pool is None:
+            return self._rollout(state, horizon, dt, noise, noise_scale)
+        shares = [
+            (state.groups(start, stop), None if noise is None else noise[:, start:stop]) for start, stop in chunks
+        ]
+        futures = [
+            self._pool.submit(self._rollout_in_inference_mode, share, horizon, dt, share_noise, noise_scale)
+            for share, share_noise in shares[1:]
+        ]
+        first = self._rollout(shares[0][0], horizon, dt, shares[0][1], noise_scale)
+        return torch.cat([first, *(future.result() for future in futures)])
+
+    def _rollout_in_inference_mode(
+        self, state: SceneState, horizon: int, dt: float, noise: Tensor | None, noise_scale: float
+    ) -> Tensor:
+        with torch.inference_mode():  # thread-local: a pool thread does not inherit the caller's
+            return self._rollout(state, horizon, dt, noise, noise_scale)
+
+    def _rollout(self, state: SceneState, horizon: int, dt: float, noise: Tensor | None, noise_scale: float) -> Tensor:
         features = self.config.features
         with torch.jit.optimized_execution(False):  # the graph as written: no profiling runs, no specialising
             return self.function(
@@ -211,6 +242,25 @@ class TorchRollout:
                 noise_scale, features.ego_frame, features.relative_neighbours, features.radius, MAX_LOG_NOISE,
                 NOISE_ROWS.start,
             )
+
+
+MIN_GROUPS_PER_WORKER = 8  # a thread's share of the copies: below, handing it over costs more than it saves
+
+
+def parallel_chunks(groups: int, workers: int) -> list[tuple[int, int]]:
+    """Contiguous (start, stop) shares of ``groups`` scene copies for at most ``workers`` threads.
+
+    Why threads help here although a second *intra-op* thread does not (docs/benchmarks/predictor.md): the
+    forecast is ~1100 small operations, each too small to split, so an intra-op thread mostly waits; a whole
+    rollout per thread is coarse work, and TorchScript's interpreter runs it without the GIL. Measured on the
+    2-core machine at load average 0.5 (shipped GAT, 15 pedestrians, 20 steps, medians of the rollout alone):
+    33 copies 8.8 ms on one thread, 7.1 ms as 17 + 16 on two; one copy costs ~3.0 ms (per-operation overhead)
+    and each further one ~0.18 ms, so a share under ``MIN_GROUPS_PER_WORKER`` copies gains less than the
+    hand-over (~1 ms) costs.
+    """
+    count = max(1, min(workers, groups // MIN_GROUPS_PER_WORKER))
+    bounds = [round(i * groups / count) for i in range(count + 1)]
+    return list(itertools.pairwise(bounds))
 
 
 _SCRIPTED: list = []  # the TorchScript form of lean_rollout, compiled once per process

@@ -67,7 +67,7 @@ class LearnedPredictor:
 
     def __init__(
         self, net: MotionNet, dt: float, num_samples: int = 0, noise_scale: float = 1.0,
-        calibration: CovarianceCalibration | None = None,
+        calibration: CovarianceCalibration | None = None, workers: int = 1,
     ) -> None:
         self.net = net.eval()
         self.dt = dt
@@ -76,6 +76,7 @@ class LearnedPredictor:
         if calibration is not None:
             check_dt(calibration.dt, dt, 'the covariance calibration')
         self.calibration = calibration  # applied to the Monte-Carlo covariance; None: the raw second moment
+        self.workers = workers  # threads the Monte-Carlo copies are shared among (inference.parallel_chunks)
         self._engine: NumpyRollout | None = None
         self._torch_engine: TorchRollout | None = None
 
@@ -133,7 +134,7 @@ class LearnedPredictor:
         """The torch rollout of the Monte-Carlo forecasts: bitwise ``network.rollout`` in fewer operations (made on
         first use)."""
         if self._torch_engine is None:
-            self._torch_engine = TorchRollout(self.net)
+            self._torch_engine = TorchRollout(self.net, self.workers)
         return self._torch_engine
 
     def _past(self, history: History) -> tuple[np.ndarray, np.ndarray | None]:
@@ -170,23 +171,28 @@ class GatPredictor(LearnedPredictor):
     name = ModelName.GAT
 
 
-def predictor_from_state(card: dict, state_dict: dict, stochastic: bool = False) -> LearnedPredictor:
+def predictor_from_state(
+    card: dict, state_dict: dict, stochastic: bool = False, workers: int = 1
+) -> LearnedPredictor:
     """Rebuild a learned predictor from its model card and weights (a stochastic one with the card's covariance
-    calibration, if it has one)."""
+    calibration, if it has one; its Monte-Carlo copies shared among ``workers`` threads)."""
     net = MotionNet(NetConfig.from_dict(card['network']))
     net.load_state_dict(state_dict)
     kind = GatPredictor if net.config.attention else MlpPredictor
     samples = card['num_samples'] if stochastic else 0
     calibration = from_card(card) if stochastic else None
-    predictor = kind(net, card['dt'], samples, card['noise_scale'], calibration)
+    predictor = kind(net, card['dt'], samples, card['noise_scale'], calibration, workers)
     if stochastic:
         predictor.name = ModelName(f'{kind.name}_stochastic')
     return predictor
 
 
-def load_predictor(name: str, weights_dir: Path | None = None, dt: float | None = None) -> Predictor:
+def load_predictor(
+    name: str, weights_dir: Path | None = None, dt: float | None = None, workers: int = 1
+) -> Predictor:
     """'cvm', 'mlp', 'gat', 'gat_stochastic' (or 'mlp_stochastic', 'gat_flow'); weights from ``weights_dir`` or the
-    shipped ones.
+    shipped ones. ``workers``: threads a stochastic GAT's Monte-Carlo copies are shared among (1: the caller's
+    thread alone, bitwise ``network.rollout``; the others ignore it).
 
     Weights are read with ``torch.load(weights_only=True)``; a card whose dt differs from ``dt`` is rejected.
     """
@@ -203,4 +209,4 @@ def load_predictor(name: str, weights_dir: Path | None = None, dt: float | None 
         from dynoslam_predictor.flow import flow_predictor_from_state  # flow.py builds on this module
 
         return flow_predictor_from_state(card, state_dict)
-    return predictor_from_state(card, state_dict, stochastic)
+    return predictor_from_state(card, state_dict, stochastic, workers)

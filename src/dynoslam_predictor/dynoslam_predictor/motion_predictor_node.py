@@ -13,7 +13,8 @@
   logged at most every ``DEGRADE_LOG_PERIOD_S``. The age of an estimate is the wall time since the backend
   published it (the message's source timestamp: the node clock under sim time moves in 0.1 s ticks), the
   handling time wall time too, so the deadline is in wall seconds (the launcher's default real-time rate).
-  Torch runs on ``torch_threads`` threads, and the model is warmed up before the node subscribes. Markers
+  Torch runs on ``torch_threads`` threads, a stochastic GAT's Monte-Carlo copies are shared among
+  ``forecast_workers`` threads, and the model is warmed up before the node subscribes. Markers
   are built after the predictions are published, and while forecasts are degraded at most every 0.5 s.
 * Serves ``predict`` (``dynoslam_msgs/srv/Predict``): forecasts of the histories in the request; a bad
   request gets ``success = false`` and the reason, never an exception.
@@ -94,7 +95,9 @@ class MotionPredictorNode(Node):
         )
         weights = Path(p['weights_dir']) if p['weights_dir'] else None
         use_torch_threads(p['torch_threads'])
-        predictor = make_predictor(p['model'], weights, p['dt'], p['cvm_acceleration_density'])
+        if p['forecast_workers'] < 1:
+            raise ValueError(f"forecast_workers must be >= 1, got {p['forecast_workers']}")
+        predictor = make_predictor(p['model'], weights, p['dt'], p['cvm_acceleration_density'], p['forecast_workers'])
         self.core = ForecastService(predictor, config, p['seed'])
         self.buffer = HistoryBuffer(history_length(self.core.predictor), p['dt'])
         self.policy = SamplePolicy(

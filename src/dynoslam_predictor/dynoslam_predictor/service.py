@@ -33,11 +33,13 @@ def make_predictor(
     weights_dir: Path | None = None,
     dt: float = 0.1,
     cvm_acceleration_density: float = CVM_ACCELERATION_DENSITY,
+    workers: int = 1,
 ) -> Predictor:
-    """``model`` by name: CVM with the given acceleration density, or the learned one (shipped weights by default)."""
+    """``model`` by name: CVM with the given acceleration density, or the learned one (shipped weights by default;
+    ``workers`` threads for a stochastic GAT's Monte-Carlo copies)."""
     if ModelName.parse(model) is ModelName.CVM:
         return CvmPredictor(acceleration_density=cvm_acceleration_density)
-    return load_predictor(model, weights_dir, dt)
+    return load_predictor(model, weights_dir, dt, workers)
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,7 @@ motion_predictor:
     min_samples: 16                  # fewest samples when short of time; below, mean-only (better calibrated than 8: deadline.py)
     forecast_deadline: 0.1           # [s wall] a forecast is due this long after its estimate was published
     torch_threads: 1                 # torch CPU threads (one per process: the graph shares 2 cores)
+    forecast_workers: 1              # threads a stochastic GAT's Monte-Carlo copies are shared among (inference.parallel_chunks)
     min_variance: 0.0001             # [m^2] added to each published covariance's diagonal (SPD contract)
     cvm_acceleration_density: 0.3    # [m^2/s^3] CVM model and fallback, as the backend's forecast
     max_pedestrians: 50              # forecast per request (topic or service) at most: the nearest to the robot
