@@ -166,12 +166,12 @@ def results(meets: bool) -> ReportResults:
 @pytest.mark.parametrize('meets', [True, False])
 def test_every_goal_row_follows_the_numbers(meets: bool) -> None:
     checks = goal_checks(results(meets))
-    assert len(checks) == 21 and all(check.met is meets for check in checks), [c for c in checks if c.met != meets]
+    assert len(checks) == 23 and all(check.met is meets for check in checks), [c for c in checks if c.met != meets]
     rows = goal_rows(results(meets))
     assert {row[2] for row in rows} == ({'yes'} if meets else {'**no**'})
-    assert ['stochastic GAT Pred RMSE 2 s ≤ 0.75 × CVM (online)', '0.70 ×' if meets else '0.90 ×',
+    assert ["stochastic GAT Pred RMSE 2 s ≤ 0.75 × CVM (online, as the SLAM's prior)", '0.70 ×' if meets else '0.90 ×',
             'yes' if meets else '**no**'] in rows
-    assert ['stochastic GAT 1σ coverage 1 s = 39.3 ± 3 %', '39.3 %' if meets else '29.3 %',
+    assert ["stochastic GAT 1σ coverage 1 s = 39.3 ± 3 % (as the SLAM's prior)", '39.3 %' if meets else '29.3 %',
             'yes' if meets else '**no**'] in rows
 
 
@@ -187,7 +187,7 @@ def test_a_section_not_run_is_neither_met_nor_missed() -> None:
     assert ['stochastic GAT LM RMSE, degraded sensing, ≤ 0.9 × CVM', 'not run', '–'] in rows
     assert ['stochastic GAT LM RMSE of tracked, undetected pedestrians, degraded sensing, ≤ 0.9 × CVM', 'not run',
             '–'] in rows
-    assert len(rows) == 12 and not any('ETH/UCY' in row[0] or 'closed loop' in row[0] for row in rows)
+    assert len(rows) == 14 and not any('ETH/UCY' in row[0] or 'closed loop' in row[0] for row in rows)
 
 
 def test_headline_says_yes_or_no_and_quotes_the_paper() -> None:

@@ -20,6 +20,7 @@ from typing import Any
 
 from dynoslam_common.parallel import add_engine_arguments, engine_config
 from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
+from dynoslam_experiments.report_forecasts import load_forecast_run
 from dynoslam_experiments.report_page import headline, model_cards, render
 from dynoslam_experiments.report_references import Method
 from dynoslam_experiments.report_runs import (
@@ -96,6 +97,7 @@ def run_report(settings: ReportSettings, reuse: ReportResults | None = None) -> 
         ethucy=ethucy,
         graph_eval=None if settings.graph_eval is None else json.loads(settings.graph_eval.read_text()),
         tracking=[load_tracking_run(path) for path in settings.tracking_eval] or None,
+        forecasts=[load_forecast_run(path) for path in settings.forecast_eval] or None,
         wall_time_s={**times, 'total': sum(times.values()) if reuse is not None else time.monotonic() - started},
         figures=list(figures),
         written=written,
@@ -146,6 +148,10 @@ def add_report_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--tracking-eval', type=Path, nargs='+', default=[], metavar='FILE.json',
                         help='section 2b from `dynoslam evaluate --association none --write FILE.md` (its FILE.json), '
                         'one per sensing: tracking without ids, CLEAR-MOT and the goals')
+    parser.add_argument('--forecast-eval', type=Path, nargs='+', default=[], metavar='FILE.json',
+                        help='section 1b from `dynoslam evaluate --prior cvm [--forecaster M] --protocol online '
+                        '--write FILE.md` (its FILE.json), one per forecaster (CVM\'s too) and sensing: the forecasts '
+                        'of the graph\'s default pipeline, every forecaster on the same estimates, and the goals')
     parser.add_argument('--sections', nargs='*', choices=SECTIONS, default=list(SECTIONS),
                         help='the sections to run (none with --reuse: only re-render, e.g. after a new --graph-eval)')
     parser.add_argument('--reuse', type=Path, metavar='RESULTS.json',
@@ -177,12 +183,14 @@ def run_report_command(args: argparse.Namespace) -> dict[str, Any]:
         sections=tuple(Section(section) for section in args.sections),
         graph_eval=args.graph_eval,
         tracking_eval=tuple(args.tracking_eval),
+        forecast_eval=tuple(args.forecast_eval),
         methods=tuple(Method(m) for m in args.methods),
     )
     if reuse is not None:  # the reused sections' settings; what this run decides: sections, inputs, outputs
         settings = replace(reuse.settings, out=settings.out, readme=settings.readme, data=settings.data,
                            workers=settings.workers, engine=settings.engine, sections=settings.sections,
                            graph_eval=settings.graph_eval, tracking_eval=settings.tracking_eval,
+                           forecast_eval=settings.forecast_eval,
                            methods=settings.methods)
     results = run_report(settings, reuse)
     print('\n'.join(headline(results)))

@@ -481,13 +481,15 @@ def prediction_bound(method: Method) -> float:
 def prediction_goal(results: ReportResults, method: Method, horizon: Horizon) -> GoalCheck:
     bound = prediction_bound(method)
     ratio = ratio_to_cvm(results.table1, method, online_pred_rmse(horizon))
-    return _check(f'{method.label} Pred RMSE {horizon.label} ≤ {bound} × CVM (online)', ratio, lambda r: r <= bound)
+    goal = f'{method.label} Pred RMSE {horizon.label} ≤ {bound} × CVM (online, as the SLAM\'s prior)'
+    return _check(goal, ratio, lambda r: r <= bound)
 
 
 def coverage_goal(results: ReportResults, level: int, horizon: Horizon) -> GoalCheck:
     ideal, tolerance = IDEAL_COVERAGE[level], GOALS.coverage_tolerance
     share = _mean(results.table1, Method.GAT_STOCHASTIC, coverage(level, horizon))
-    goal = f'stochastic GAT {level}σ coverage {horizon.label} = {100 * ideal:.1f} ± {100 * tolerance:.0f} %'
+    share_goal = f'{100 * ideal:.1f} ± {100 * tolerance:.0f} %'
+    goal = f"stochastic GAT {level}σ coverage {horizon.label} = {share_goal} (as the SLAM's prior)"
     return _check(goal, share, lambda c: abs(c - ideal) <= tolerance, '%')
 
 
@@ -581,6 +583,10 @@ def goal_checks(results: ReportResults) -> list[GoalCheck]:
         from dynoslam_experiments.report_tracking import tracking_goal_checks
 
         checks += tracking_goal_checks(results.tracking)
+    if results.forecasts:
+        from dynoslam_experiments.report_forecasts import forecast_goal_checks
+
+        checks += forecast_goal_checks(results.forecasts)
     return checks
 
 
@@ -811,6 +817,10 @@ def render(results: ReportResults, figures: Sequence[FigureFile], cards: Sequenc
             _backend_table(results.table1, windowed=False),
             '',
         ]
+    if results.forecasts:
+        from dynoslam_experiments.report_forecasts import forecasts_section
+
+        parts += forecasts_section(results.forecasts)
     if results.degraded is not None:
         parts += [
             '## 2. Degraded sensing (120° field of view, 30 % misses), online',

@@ -108,7 +108,7 @@ class Goals:
 
     stochastic_gat_pred_vs_cvm: float = 0.75  # Pred RMSE ratio to CVM (online), at 1 s and 2 s
     gat_pred_vs_cvm: float = 0.85
-    coverage_levels: tuple[int, ...] = (1, 2)  # k-sigma levels whose coverage is a goal
+    coverage_levels: tuple[int, ...] = (1, 2, 3)  # k-sigma levels whose coverage is a goal (issue 14: every level)
     coverage_tolerance: float = 0.03  # |coverage - Gaussian ideal|; also what the discussion calls calibrated
     degraded_lm_vs_cvm: float = 0.9  # stochastic GAT's LM RMSE ratio to CVM, degraded sensing
     forecast_p95_ms: float = 10.0  # stochastic forecast, 15 pedestrians x 32 samples x 20 steps

@@ -143,6 +143,7 @@ class ReportSettings:
     sections: tuple[Section, ...] = SECTIONS
     graph_eval: Path | None = None  # the JSON of ``dynoslam graph-eval --write FILE.md`` (FILE.json): section 4b
     tracking_eval: tuple[Path, ...] = ()  # JSONs of ``dynoslam evaluate --association none --write FILE.md``: 2b
+    forecast_eval: tuple[Path, ...] = ()  # JSONs of ``dynoslam evaluate --prior cvm --forecaster M --write F.md``: 1b
     methods: tuple[Method, ...] = TABLE_METHODS
     """The motion priors and forecasters the backend and closed-loop sections run (``--methods``); with ``--reuse``
     the others' rows come from the earlier run, so a model is added without re-running the rest."""
@@ -241,6 +242,7 @@ class ReportResults:
     ethucy: dict[Method, EthUcyRun] | None = None
     graph_eval: dict[str, Any] | None = None  # ``dynoslam graph-eval``'s result (graph_scoring's row format)
     tracking: list[BackendRun] | None = None  # ``dynoslam evaluate --association none`` runs (section 2b)
+    forecasts: list[BackendRun] | None = None  # ``dynoslam evaluate --prior cvm --forecaster M`` runs (section 1b)
     wall_time_s: dict[str, float] = field(default_factory=dict)  # per part, and 'total'
     figures: list[FigureFile] = field(default_factory=list)  # written by the figures section (kept for --reuse)
     written: dict[Section, str] = field(default_factory=dict)  # when each section that ran was run (UTC)

@@ -115,11 +115,27 @@ class BackendExperiment:
     association: str = 'ids'  # ids: the sensor's; none: no ids, the backend associates (CLEAR-MOT scored)
     prior_covariance: str = 'forecast'  # a learned prior's covariance (``priors.PriorCovariance``)
     prior_gate: float = 0.0  # innovation gate of a learned prior (``BackendConfig.prior_gate``; 0: off)
+    # the model whose forecasts of the estimates are scored, when it is not the prior: with prior 'cvm' this is the
+    # node graph's default pipeline (the backend's own CVM prior, the motion predictor forecasting its estimates)
+    forecaster: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.forecaster is not None and self.prior in LEARNED_MODELS and self.forecaster != self.prior:
+            raise ValueError(
+                f'forecaster {self.forecaster!r} with the learned prior {self.prior!r}: a learned prior is its own '
+                "forecaster (the forecasts' first step is the prior); choose prior 'cvm' or 'none'"
+            )
+
+    @property
+    def forecasts(self) -> str:
+        """The model whose forecasts are scored: ``forecaster``, else the prior's (CVM for 'none' and 'cvm')."""
+        return self.forecaster or self.prior
 
     @property
     def protocols(self) -> tuple[str, ...]:
         protocols = ('windowed', 'online') if self.protocol == 'both' else (self.protocol,)
-        online_only = self.prior in LEARNED_MODELS or self.association == 'none'  # no predictor, no association
+        learned = self.prior in LEARNED_MODELS or self.forecasts in LEARNED_MODELS  # the windowed one has no predictor
+        online_only = learned or self.association == 'none'  # nor an association
         return ('online',) if online_only else protocols
 
 
@@ -151,12 +167,12 @@ def run_backend(experiment: BackendExperiment) -> tuple[list[EpisodeMetrics], Ba
 
         seeds = split_seeds(experiment.data, 'test')[: experiment.episodes]
         load_recording = partial(load_recording, experiment.data, sensors=sensors)
-    if learned:
+    if experiment.forecasts in LEARNED_MODELS:  # the learned prior, or a learned forecaster beside the CVM prior
         from dynoslam_backend.priors import PriorConfig, PriorCovariance
         from dynoslam_experiments.slam_priors import make_learned_forecaster
 
         priors = PriorConfig(covariance=PriorCovariance(experiment.prior_covariance))
-        make_forecaster = partial(make_learned_forecaster, experiment.prior, priors=priors)
+        make_forecaster = partial(make_learned_forecaster, experiment.forecasts, priors=priors)
     episode = partial(evaluate_episode, config=config, make_forecaster=make_forecaster, load_recording=load_recording)
     results = map_with_progress(episode, seeds, experiment.workers, f'evaluate {experiment.prior}', experiment.engine)
     source = f'dataset {experiment.data} (test split)' if experiment.data else 'simulated (go-to-goal robot)'

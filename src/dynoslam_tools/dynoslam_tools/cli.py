@@ -313,19 +313,31 @@ def _run_settings(run: Any) -> dict[str, Any]:
     return settings | stored['machine']
 
 
-def cmd_evaluate(args: argparse.Namespace) -> int:
-    """Backend accuracy, consistency, forecasts and timing over seeded episodes, in-process."""
-    from dynoslam_experiments.runs import BackendExperiment, run_backend
+def _backend_experiment(args: argparse.Namespace) -> Any:
+    """``dynoslam evaluate``'s options as a ``BackendExperiment`` (ValueError on a bad combination)."""
+    from dynoslam_experiments.runs import BackendExperiment
 
-    experiment = BackendExperiment(
+    return BackendExperiment(
         prior=args.prior, episodes=args.episodes, seed=args.seed, data=args.data, protocol=args.protocol,
         window=args.window, huber=args.huber, pedestrians=args.pedestrians, field_of_view=args.field_of_view,
         miss_probability=args.miss_probability, workers=args.workers, engine=engine_config(args),
         landmarks=args.landmarks, association=args.association, prior_covariance=args.prior_covariance,
-        prior_gate=args.prior_gate,
+        prior_gate=args.prior_gate, forecaster=args.forecaster,
     )
-    if args.prior in LEARNED_MODELS and args.protocol != 'online':
-        print('[dynoslam evaluate] learned priors: online protocol only (the windowed solver has no predictor)')
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    """Backend accuracy, consistency, forecasts and timing over seeded episodes, in-process."""
+    from dynoslam_experiments.runs import run_backend
+
+    try:
+        experiment = _backend_experiment(args)
+    except ValueError as error:
+        raise SystemExit(f'dynoslam evaluate: {error}') from None
+    learned = args.prior in LEARNED_MODELS or experiment.forecasts in LEARNED_MODELS
+    if learned and args.protocol != 'online':
+        print('[dynoslam evaluate] learned priors and forecasters: online protocol only (the windowed solver has no '
+              'predictor)')
     from dynoslam_common.records import to_json
 
     _, run = run_backend(experiment)
@@ -334,7 +346,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     print(table, file=sys.stderr if args.json else sys.stdout)
     if args.write:
         settings = _run_settings(run) | {'protocols': list(experiment.protocols)}
-        _write_report(args.write, f'Backend evaluation: prior {args.prior}, {args.episodes} episodes', settings, table)
+        forecasts = f', forecasts {args.forecaster}' if args.forecaster else ''
+        title = f'Backend evaluation: prior {args.prior}{forecasts}, {args.episodes} episodes'
+        _write_report(args.write, title, settings, table)
         # beside the page, the whole run: `dynoslam report --tracking-eval FILE.json` renders its tracking section
         args.write.with_suffix('.json').write_text(json.dumps(to_json(run), indent=1, default=str) + '\n')
     if args.json:
@@ -583,6 +597,10 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     _episode_options(evaluate, episodes=100)
     evaluate.add_argument('--prior', choices=['none', 'cvm', *LEARNED_MODELS], default='cvm',
                           help='pedestrian motion prior (learned ones from the shipped weights)')
+    evaluate.add_argument('--forecaster', choices=['cvm', *LEARNED_MODELS],
+                          help="score this model's forecasts of the estimates instead of the prior's (with --prior "
+                          'cvm: the node graph\'s default pipeline, the backend on its CVM prior and the motion '
+                          'predictor forecasting its estimates; the estimates are those of --prior cvm alone)')
     evaluate.add_argument('--prior-covariance', choices=['forecast', 'fixed'], default='forecast',
                           help="a learned prior's covariance: a stochastic forecast's first step (forecast), or "
                           "the fixed learned velocity std for every model (fixed)")
