@@ -13,7 +13,7 @@ import pytest
 
 from dynoslam_backend.factors import odometry_increment
 from dynoslam_backend.forecast import cvm_forecast
-from dynoslam_backend.graph import PRIOR_GATE, BackendConfig, MotionPrior, VelocityPrior
+from dynoslam_backend.graph import PRIOR_GATE, BackendConfig, LearnedPriorSteps, MotionPrior, VelocityPrior
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput, StepInput
 from dynoslam_backend.keys import MAX_STEP, is_robot, pedestrian_of
 from dynoslam_backend.slam import DynamicSlam, PedestrianEstimate
@@ -157,6 +157,34 @@ def test_the_innovation_gate_drops_a_confident_wrong_prior_and_keeps_a_right_one
     assert wrong_slam.builder.gated_priors >= 0.5 * priors_used  # 1.4-2 m/s off (0.14-0.2 m a step): mostly dropped
     assert lm_rmse(right, data) < 0.6 * lm_rmse(none, data)
     assert lm_rmse(misled, data) < 1.5 * lm_rmse(none, data)  # the CVM guess instead: no worse than a weak prior
+
+
+def test_a_learned_prior_on_undetected_steps_only_leaves_the_detected_ones_to_constant_velocity() -> None:
+    """``learned_prior_steps`` UNDETECTED: a confidently wrong prior no longer bends the detected steps (their error
+    as with the CVM guess's sigma), and a right one still carries a pedestrian through its missed steps."""
+    velocities = np.array([[1.0, 0.0], [0.0, -0.8], [0.5, 0.5]])
+    visible = np.ones((60, 3), dtype=bool)
+    visible[30:34, 0] = False  # pedestrian 1 missed for 4 steps
+    data = synthetic(60, velocities, seed=5, visible=visible)
+    oracle = {p: VelocityPrior(v, np.eye(2) * 0.05**2, v) for p, v in enumerate(velocities, start=1)}
+    wrong = {p: VelocityPrior(-v.mean, v.covariance, v.mean) for p, v in oracle.items()}
+    every, undetected = (
+        BackendConfig(motion_prior=MotionPrior.LEARNED, learned_prior_steps=steps)
+        for steps in (LearnedPriorSteps.ALL, LearnedPriorSteps.UNDETECTED)
+    )
+    misled_everywhere = run(data, every, lambda _: wrong)
+    misled_where_missed = run(data, undetected, lambda _: wrong)
+    cvm = run(data, BackendConfig(motion_prior=MotionPrior.CVM))
+    assert lm_rmse(misled_where_missed, data) < 0.5 * lm_rmse(misled_everywhere, data)
+    assert lm_rmse(misled_where_missed, data) < 1.5 * lm_rmse(cvm, data)  # constant velocity where detected
+    carried = run(data, undetected, lambda _: oracle)
+    through = [p for e in carried[30:34] for p in e.pedestrians if p.pedestrian == 1]
+    assert len(through) == 4 and not any(p.detected for p in through)
+    errors = [
+        np.linalg.norm(relative(e.robot_pose, p.position) - relative(data.robot[e.step], data.pedestrians[e.step][0]))
+        for e, p in zip(carried[30:34], through, strict=True)
+    ]
+    assert max(errors) < 0.2  # the oracle's velocity through the gap
 
 
 def test_detection_covariance_is_the_range_along_the_ray_and_the_arc_across() -> None:

@@ -34,7 +34,7 @@ from visualization_msgs.msg import MarkerArray
 
 from dynoslam_backend import messages
 from dynoslam_backend.forecast import cvm_forecast
-from dynoslam_backend.graph import BackendConfig, MotionPrior, VelocityPrior
+from dynoslam_backend.graph import BackendConfig, LearnedPriorSteps, MotionPrior, VelocityPrior
 from dynoslam_backend.inputs import StepInput
 from dynoslam_backend.pairing import Dropped, PairingConfig, StepPairing, Timeline
 from dynoslam_backend.priors import PriorConfig, TrackHistories, track_histories, velocity_priors
@@ -78,6 +78,7 @@ def backend_config(p: dict[str, Any]) -> BackendConfig:
         forecast_acceleration_density=p['forecast_acceleration_density'],
         fallback_velocity_std=p['fallback_velocity_std'],
         prior_gate=p['prior_gate'],
+        learned_prior_steps=LearnedPriorSteps(p['learned_prior_steps']),
         landmark_ids=tuple(p['landmark_ids']),
     )
 

@@ -31,6 +31,13 @@ class MotionPrior(enum.Enum):
     LEARNED = 'learned'  # predicted velocity mean and covariance per pedestrian and step
 
 
+class LearnedPriorSteps(enum.Enum):
+    """The steps of a track a learned prior is applied at (``BackendConfig.learned_prior_steps``)."""
+
+    ALL = 'all'  # every step the predictor forecast
+    UNDETECTED = 'undetected'  # only where the pedestrian is not detected; detected steps get constant velocity
+
+
 @dataclass(frozen=True)
 class VelocityPrior:
     """A predicted velocity for the interval ending at the current step (world frame).
@@ -93,6 +100,15 @@ class BackendConfig:
     their intervals and on validation episodes under degraded sensing it is slightly worse (docs/predictor.md,
     "Innovation gate"). The test leaves out the last estimate's own uncertainty, so a consistent prior is gated
     more often than the nominal 1 in 1000.
+    """
+    learned_prior_steps: LearnedPriorSteps = LearnedPriorSteps.ALL
+    """Where a learned prior applies: every step, or only the steps a pedestrian is not detected (on detected ones
+    its velocity change gets the CVM prior's sigma ``acceleration_std * dt`` about constant velocity instead).
+
+    Why: on a detected step the detection fixes the position and the prior mostly bends the velocity estimate
+    toward the forecast, which the next forecast then starts from (the learned prior's estimates forecast worse
+    than the CVM prior's: docs/RESULTS.md section 1b); where the pedestrian is missed the prior is what carries
+    the track. See docs/predictor.md ("Learned prior on undetected steps") for the measurements.
     """
 
 
@@ -239,7 +255,11 @@ class GraphBuilder:
                                                                                          detection):
                 self.gated_priors += 1
                 velocity = None
-            velocity = velocity or self._fallback_velocity(pedestrian, step, dt, previous)
+            if velocity is not None and detected and self._constant_velocity_when_detected(pedestrian, step, previous):
+                velocity = self._fallback_velocity(pedestrian, step, dt, previous, self.config.acceleration_std * dt)
+            velocity = velocity or self._fallback_velocity(
+                pedestrian, step, dt, previous, self.config.fallback_velocity_std
+            )
             new.factors.add(self._learned_factor(pedestrian, step, dt, velocity, previous))
             _set_prediction(new.values, current, last_position + velocity.mean * dt)
         if not detected:
@@ -294,12 +314,23 @@ class GraphBuilder:
         spread = velocity.covariance * dt * dt + covariance
         return float(innovation @ np.linalg.solve(spread, innovation)) <= self.config.prior_gate
 
-    def _fallback_velocity(self, pedestrian: int, step: int, dt: float, previous: gtsam.Values) -> VelocityPrior:
-        """CVM from the estimates when the learned prior has nothing for this pedestrian."""
+    def _constant_velocity_when_detected(self, pedestrian: int, step: int, previous: gtsam.Values) -> bool:
+        """A detected step gets constant velocity instead of the learned prior (``learned_prior_steps``), where the
+        two steps before it give that velocity."""
+        return self.config.learned_prior_steps is LearnedPriorSteps.UNDETECTED and previous.exists(
+            position_key(pedestrian, step - 2)
+        )
+
+    @staticmethod
+    def _fallback_velocity(
+        pedestrian: int, step: int, dt: float, previous: gtsam.Values, std: float
+    ) -> VelocityPrior:
+        """Constant velocity from the estimates, velocity change sigma ``std`` [m/s]: where the learned prior has
+        nothing for this pedestrian, is gated, or is not applied (``learned_prior_steps``)."""
         before = position_key(pedestrian, step - 2)
         last = previous.atPoint2(position_key(pedestrian, step - 1))
         mean = (last - previous.atPoint2(before)) / dt if previous.exists(before) else np.zeros(2)
-        return VelocityPrior(mean, np.eye(2) * self.config.fallback_velocity_std**2, mean)
+        return VelocityPrior(mean, np.eye(2) * std**2, mean)
 
 
 def detection_covariance(direction: float, range_: float, range_std: float, bearing_std: float) -> np.ndarray:

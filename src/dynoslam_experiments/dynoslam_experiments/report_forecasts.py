@@ -4,9 +4,9 @@ the motion predictor forecasting its estimates. From the JSON that ``dynoslam ev
 
 Why a section of its own: table 1's learned rows feed each forecast's first step back into the backend as its
 velocity prior, which changes the estimates every later forecast starts from, so table 1 compares forecasts
-of different estimates (docs/RESULTS.md §1b sets the two side by side). In the graph the backend keeps its CVM prior by default
-(``dynamic_slam.motion_prior: cvm``); here every forecaster sees the same estimates, those of the CVM row, which
-the table checks (identical robot RMSE), so the ratios to CVM are of forecasts of the same states.
+of different estimates. In the graph the backend keeps its CVM prior by default (``dynamic_slam.motion_prior:
+cvm``); here every forecaster sees the same estimates, those of the CVM row, which the table checks (identical
+robot RMSE), so the ratios to CVM are of forecasts of the same states.
 
 Pure: typed runs in, Markdown out; the goals' verdicts are computed here from the numbers and ``GOALS``.
 """

@@ -115,6 +115,7 @@ class BackendExperiment:
     association: str = 'ids'  # ids: the sensor's; none: no ids, the backend associates (CLEAR-MOT scored)
     prior_covariance: str = 'forecast'  # a learned prior's covariance (``priors.PriorCovariance``)
     prior_gate: float = 0.0  # innovation gate of a learned prior (``BackendConfig.prior_gate``; 0: off)
+    learned_prior_steps: str = 'all'  # where a learned prior applies (``graph.LearnedPriorSteps``)
     # the model whose forecasts of the estimates are scored, when it is not the prior: with prior 'cvm' this is the
     # node graph's default pipeline (the backend's own CVM prior, the motion predictor forecasting its estimates)
     forecaster: str | None = None
@@ -141,7 +142,7 @@ class BackendExperiment:
 
 def run_backend(experiment: BackendExperiment) -> tuple[list[EpisodeMetrics], BackendRun]:
     """Per-episode results and their summary (settings, metrics with 95 % intervals, machine)."""
-    from dynoslam_backend.graph import BackendConfig, MotionPrior
+    from dynoslam_backend.graph import BackendConfig, LearnedPriorSteps, MotionPrior
     from dynoslam_experiments.run_results import BackendRun
     from dynoslam_experiments.slam_evaluation import EvaluationConfig, evaluate_episode, summarize
     from dynoslam_sim.sensors import Association, SensorConfig
@@ -154,7 +155,8 @@ def run_backend(experiment: BackendExperiment) -> tuple[list[EpisodeMetrics], Ba
     prior = MotionPrior.LEARNED if learned else MotionPrior(experiment.prior)
     config = EvaluationConfig(
         backend=BackendConfig(motion_prior=prior, window_steps=experiment.window, huber_k=experiment.huber,
-                              prior_gate=experiment.prior_gate),
+                              prior_gate=experiment.prior_gate,
+                              learned_prior_steps=LearnedPriorSteps(experiment.learned_prior_steps)),
         sensors=sensors,
         num_pedestrians=experiment.pedestrians,
         protocols=experiment.protocols,
@@ -174,7 +176,8 @@ def run_backend(experiment: BackendExperiment) -> tuple[list[EpisodeMetrics], Ba
         priors = PriorConfig(covariance=PriorCovariance(experiment.prior_covariance))
         make_forecaster = partial(make_learned_forecaster, experiment.forecasts, priors=priors)
     episode = partial(evaluate_episode, config=config, make_forecaster=make_forecaster, load_recording=load_recording)
-    results = map_with_progress(episode, seeds, experiment.workers, f'evaluate {experiment.prior}', experiment.engine)
+    label = f'evaluate {experiment.prior}' + (f', forecasts {experiment.forecaster}' if experiment.forecaster else '')
+    results = map_with_progress(episode, seeds, experiment.workers, label, experiment.engine)
     source = f'dataset {experiment.data} (test split)' if experiment.data else 'simulated (go-to-goal robot)'
     return results, BackendRun(experiment, source, (seeds[0], seeds[-1]), summarize(results, config.backend),
                                Machine.here())
