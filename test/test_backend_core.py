@@ -132,9 +132,10 @@ def test_learned_displacement_interface_uses_the_predicted_mean_and_covariance()
     velocities = np.array([[1.0, 0.0], [0.0, -0.8], [0.5, 0.5]])
     data = synthetic(60, velocities, seed=5)
     oracle = {p: VelocityPrior(v, np.eye(2) * 0.01**2) for p, v in enumerate(velocities, start=1)}
-    learned = run(data, BackendConfig(motion_prior=MotionPrior.LEARNED), priors=lambda step: oracle)
+    every_step = BackendConfig(motion_prior=MotionPrior.LEARNED, learned_prior_steps=LearnedPriorSteps.ALL)
+    learned = run(data, every_step, priors=lambda step: oracle)
     wrong = {p: VelocityPrior(-v.mean, v.covariance) for p, v in oracle.items()}
-    misled = run(data, BackendConfig(motion_prior=MotionPrior.LEARNED), priors=lambda step: wrong)
+    misled = run(data, every_step, priors=lambda step: wrong)
     none = run(data, BackendConfig(motion_prior=MotionPrior.NONE))
     assert lm_rmse(learned, data) < 0.6 * lm_rmse(none, data)  # a good prior helps
     assert lm_rmse(misled, data) > lm_rmse(none, data)  # and a confident wrong one hurts: it is really used
@@ -147,7 +148,10 @@ def test_the_innovation_gate_drops_a_confident_wrong_prior_and_keeps_a_right_one
     data = synthetic(60, velocities, seed=5)
     oracle = {p: VelocityPrior(v, np.eye(2) * 0.05**2, v) for p, v in enumerate(velocities, start=1)}
     wrong = {p: VelocityPrior(-v.mean, v.covariance, v.mean) for p, v in oracle.items()}
-    config = BackendConfig(motion_prior=MotionPrior.LEARNED, prior_gate=PRIOR_GATE)
+    # the gate acts on detected steps: the prior must apply there (the default applies it where undetected only)
+    config = BackendConfig(
+        motion_prior=MotionPrior.LEARNED, prior_gate=PRIOR_GATE, learned_prior_steps=LearnedPriorSteps.ALL
+    )
     right_slam, wrong_slam = DynamicSlam(config, tuple(data.robot[0])), DynamicSlam(config, tuple(data.robot[0]))
     right = [right_slam.update(step, oracle) for step in data.inputs]
     misled = [wrong_slam.update(step, wrong) for step in data.inputs]

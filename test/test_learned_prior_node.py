@@ -7,7 +7,7 @@ import numpy as np
 from rclpy.parameter import Parameter
 from test_backend_node import Probe, ReferenceCore, make_backend, node_parameters, simulated_sweeps
 
-from dynoslam_backend.graph import MotionPrior
+from dynoslam_backend.graph import LearnedPriorSteps, MotionPrior
 from dynoslam_common.ros_time import from_stamp
 from dynoslam_experiments.slam_priors import LearnedForecaster
 from dynoslam_predictor.models import CvmPredictor
@@ -28,6 +28,7 @@ def test_learned_priors_match_the_in_process_forecaster_and_survive_a_dead_predi
     )
     reference = ReferenceCore(node_parameters(**LEARNED))
     assert reference.core.config.motion_prior is MotionPrior.LEARNED
+    assert reference.core.config.learned_prior_steps is LearnedPriorSteps.UNDETECTED  # the yaml's default
     forecaster = LearnedForecaster(CvmPredictor(acceleration_density=0.3))
     priors: dict = {}
     sweeps = simulated_sweeps(seed=4, num_pedestrians=6, ticks=24)
@@ -60,7 +61,8 @@ def test_the_node_warns_when_its_gate_replaces_confident_wrong_priors(ros_contex
     from dynoslam_backend.graph import PRIOR_GATE, VelocityPrior
     from dynoslam_backend.inputs import StepInput
 
-    backend = make_backend(ros_context, **LEARNED, prior_gate=PRIOR_GATE)
+    # the gate acts on detected steps, where the default (undetected only) applies no learned prior
+    backend = make_backend(ros_context, **LEARNED, prior_gate=PRIOR_GATE, learned_prior_steps='all')
     warned: list[str] = []
     backend.warn = lambda text, cause=None: warned.append(text)
     parameters = node_parameters(**LEARNED)

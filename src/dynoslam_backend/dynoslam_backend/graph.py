@@ -101,14 +101,18 @@ class BackendConfig:
     "Innovation gate"). The test leaves out the last estimate's own uncertainty, so a consistent prior is gated
     more often than the nominal 1 in 1000.
     """
-    learned_prior_steps: LearnedPriorSteps = LearnedPriorSteps.ALL
+    learned_prior_steps: LearnedPriorSteps = LearnedPriorSteps.UNDETECTED
     """Where a learned prior applies: every step, or only the steps a pedestrian is not detected (on detected ones
     its velocity change gets the CVM prior's sigma ``acceleration_std * dt`` about constant velocity instead).
 
     Why: on a detected step the detection fixes the position and the prior mostly bends the velocity estimate
     toward the forecast, which the next forecast then starts from (the learned prior's estimates forecast worse
     than the CVM prior's: docs/RESULTS.md section 1b); where the pedestrian is missed the prior is what carries
-    the track. See docs/predictor.md ("Learned prior on undetected steps") for the measurements.
+    the track. Measured on validation episodes (simulated seeds 7000-7099, no model trained or selected on them),
+    degraded sensing, stochastic GAT (docs/results/backend_gat_stochastic_degraded_7000_{gate_0,undetected}.md):
+    LM RMSE of the tracked, undetected pedestrians 0.1609 -> 0.1536 m, of the detected ones 0.0868 -> 0.0862 m,
+    Pred RMSE at 2 s 1.221 -> 1.114 m, robot RMSE 0.0327 -> 0.0326 m. The innovation gate (``prior_gate``) acts
+    on detected steps only, so it matters only with ``ALL``.
     """
 
 

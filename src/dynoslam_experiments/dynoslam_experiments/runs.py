@@ -115,7 +115,7 @@ class BackendExperiment:
     association: str = 'ids'  # ids: the sensor's; none: no ids, the backend associates (CLEAR-MOT scored)
     prior_covariance: str = 'forecast'  # a learned prior's covariance (``priors.PriorCovariance``)
     prior_gate: float = 0.0  # innovation gate of a learned prior (``BackendConfig.prior_gate``; 0: off)
-    learned_prior_steps: str = 'all'  # where a learned prior applies (``graph.LearnedPriorSteps``)
+    learned_prior_steps: str = 'undetected'  # where a learned prior applies (``graph.LearnedPriorSteps``)
     # the model whose forecasts of the estimates are scored, when it is not the prior: with prior 'cvm' this is the
     # node graph's default pipeline (the backend's own CVM prior, the motion predictor forecasting its estimates)
     forecaster: str | None = None

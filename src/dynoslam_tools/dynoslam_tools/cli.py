@@ -607,9 +607,9 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     evaluate.add_argument('--prior-gate', type=non_negative_float, default=0.0,
                           help='innovation gate of a learned prior on detected steps (squared Mahalanobis; 0: off; '
                           'recommended: dynoslam_backend.graph.PRIOR_GATE, chi-square(2) 99.9 %%)')
-    evaluate.add_argument('--learned-prior-steps', choices=['all', 'undetected'], default='all',
-                          help='where a learned prior applies: every step, or only where the pedestrian is not '
-                          'detected (detected steps get constant velocity; graph.LearnedPriorSteps)')
+    evaluate.add_argument('--learned-prior-steps', choices=['all', 'undetected'], default='undetected',
+                          help='where a learned prior applies: only where the pedestrian is not detected (default; '
+                          'detected steps get constant velocity), or every step (graph.LearnedPriorSteps)')
     evaluate.add_argument('--data', type=Path, help="episodes of this dataset's test split instead of simulating")
     evaluate.add_argument('--protocol', choices=['windowed', 'online', 'both'], default='both')
     evaluate.add_argument('--window', type=positive_int, default=20, help='window length in steps')

@@ -25,7 +25,7 @@ dynamic_slam:
     learned_min_velocity_std: 0.05   # [m/s] learned prior: floor of a stochastic model's velocity sigmas
     fallback_velocity_std: 0.5       # [m/s] learned prior missing for a pedestrian: CVM guess with this sigma
     prior_gate: 0.0                  # > 0: a learned prior farther than this (squared Mahalanobis) from its detection gets the CVM guess instead (recommended 13.82)
-    learned_prior_steps: all         # learned prior: all steps | undetected (detected steps get constant velocity: BackendConfig.learned_prior_steps)
+    learned_prior_steps: undetected  # learned prior: undetected steps only (detected ones get constant velocity) | all (BackendConfig.learned_prior_steps)
     odom_timeout: 0.3                # [s wall] detections wait this long for their odometry, then step without it
     time_jump_reset: 1.0             # [s] detections this much older than the last step, confirmed by the next sweep, restart the graph (bag loop)
     time_jump_forward: 10.0          # [s] detections this much after the last step: dropped, unless the next sweep confirms (then a restart)
