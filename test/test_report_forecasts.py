@@ -55,7 +55,7 @@ def test_every_forecast_goal_follows_the_numbers(meets: bool) -> None:
     assert len(checks) == 2 + 1 + 6  # two horizons, the mean against the deterministic GAT, 3 levels x 2 horizons
     assert all(check.met is meets for check in checks), [c for c in checks if c.met is not meets]
     assert checks[1].measured == ('0.700 ×' if meets else '0.800 ×')  # 2 s, from the full-sensing runs only
-    assert checks[2].measured == ('0.980 vs 0.980 m' if meets else '1.120 vs 1.092 m')
+    assert checks[2].measured == ('0.980 vs 0.980 m (bound 0.980)' if meets else '1.120 vs 1.092 m (bound 1.092)')
     expected = ['39.3 %', '39.3 %', '86.5 %', '86.5 %', '98.9 %', '98.9 %'] if meets else \
         ['49.3 %', '49.3 %', '96.5 %', '96.5 %', '108.9 %', '108.9 %']
     assert [c.measured for c in checks[3:]] == expected

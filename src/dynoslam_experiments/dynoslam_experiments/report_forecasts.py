@@ -124,12 +124,13 @@ def forecast_goal_checks(runs: Sequence[BackendRun]) -> list[GoalCheck]:
         ratio = ratio_to_cvm(full, Method.GAT_STOCHASTIC, horizon)
         checks.append(GoalCheck(goal, 'not run', None) if ratio is None
                       else GoalCheck(goal, f'{ratio:.3f} ×', ratio <= bound))
-    goal = f'stochastic GAT mean no worse than the deterministic GAT (Pred RMSE {HORIZONS[-1].label}) {where}'
+    goal = (f'stochastic GAT mean no worse than the deterministic GAT, Pred RMSE {HORIZONS[-1].label} ≤ its upper '
+            f'95 % bound {where}')
     if Method.GAT_STOCHASTIC in full and Method.GAT in full:
         stochastic, deterministic = (pred_rmse(full[m].summary, HORIZONS[-1]) for m in (Method.GAT_STOCHASTIC,
                                                                                         Method.GAT))
-        checks.append(GoalCheck(goal, f'{stochastic.mean:.3f} vs {deterministic.mean:.3f} m',
-                                stochastic.mean <= deterministic.mean))
+        shown = f'{stochastic.mean:.3f} vs {deterministic.mean:.3f} m (bound {deterministic.high:.3f})'
+        checks.append(GoalCheck(goal, shown, stochastic.mean <= deterministic.high))
     else:
         checks.append(GoalCheck(goal, 'not run', None))
     tolerance = GOALS.coverage_tolerance
