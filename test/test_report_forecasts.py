@@ -100,6 +100,15 @@ def test_a_run_not_on_the_cvm_prior_is_refused(tmp_path: Path) -> None:
     assert BackendExperiment(prior='cvm').forecasts == 'cvm'
 
 
+def test_the_experiments_and_the_command_line_default_to_the_backends_learned_prior_steps() -> None:
+    from dynoslam_backend.graph import BackendConfig
+    from dynoslam_tools.cli import build_parser
+
+    default = BackendConfig().learned_prior_steps.value
+    assert BackendExperiment().learned_prior_steps == default
+    assert build_parser().parse_args(['evaluate']).learned_prior_steps == default
+
+
 def test_the_report_adds_the_section_goals_to_its_goal_table() -> None:
     base = results(True)
     with_forecasts = replace(base, forecasts=runs(False))

@@ -254,9 +254,11 @@ def parallel_chunks(groups: int, workers: int) -> list[tuple[int, int]]:
     forecast is ~1100 small operations, each too small to split, so an intra-op thread mostly waits; a whole
     rollout per thread is coarse work, and TorchScript's interpreter runs it without the GIL. Measured on the
     2-core machine at load average 0.5 (shipped GAT, 15 pedestrians, 20 steps, medians of the rollout alone):
-    33 copies 8.8 ms on one thread, 7.1 ms as 17 + 16 on two; one copy costs ~3.0 ms (per-operation overhead)
+    33 copies 8.8 ms on one thread, 7.1 ms as 16 + 17 on two; one copy costs ~3.0 ms (per-operation overhead)
     and each further one ~0.18 ms, so a share under ``MIN_GROUPS_PER_WORKER`` copies gains less than the
-    hand-over (~1 ms) costs.
+    hand-over (~1 ms) costs. Only on a machine with a core to spare: with the node graph running beside it the
+    second share waits for a core and two threads are slower (``dynoslam bench predictor --with-graph``), so the
+    node's ``forecast_workers`` is 1 by default.
     """
     count = max(1, min(workers, groups // MIN_GROUPS_PER_WORKER))
     bounds = [round(i * groups / count) for i in range(count + 1)]
