@@ -15,11 +15,12 @@ from dynoslam_common.records import to_json
 from dynoslam_experiments.report_forecasts import (
     by_sensing,
     forecast_goal_checks,
+    forecast_headline,
     forecasts_section,
     load_forecast_run,
     same_estimates,
 )
-from dynoslam_experiments.report_page import goal_checks
+from dynoslam_experiments.report_page import goal_checks, headline
 from dynoslam_experiments.report_references import Method
 from dynoslam_experiments.run_results import BackendRun
 from dynoslam_experiments.runs import DEGRADED_SENSING, BackendExperiment
@@ -115,3 +116,15 @@ def test_the_report_adds_the_section_goals_to_its_goal_table() -> None:
     added = goal_checks(with_forecasts)[len(goal_checks(base)):]
     assert len(added) == 9 and all(check.met is False for check in added)
     assert Method.GAT_STOCHASTIC.label in added[0].goal and Horizon.ONE_S.label in added[0].goal
+
+
+@pytest.mark.parametrize('meets', [True, False])
+def test_the_readme_headline_quotes_the_graphs_forecasts_with_their_verdicts(meets: bool) -> None:
+    line = forecast_headline(runs(meets))
+    verdict = 'yes' if meets else 'no'
+    assert f'stochastic GAT {0.7 * 1.4 if meets else 0.8 * 1.4:.3f} m, {0.7 if meets else 0.8:.3f} × CVM' in line
+    assert f'(goal ≤ 0.75 × CVM: {verdict})' in line and f'(ideal 86.5 ± 3 %: {verdict})' in line
+    assert line in headline(replace(results(True), forecasts=runs(meets)))
+    mixed = runs(True)
+    mixed[2] = run('gat_stochastic', 0.7, robot=0.09)  # other estimates: no line
+    assert forecast_headline(mixed) is None and forecast_headline([]) is None

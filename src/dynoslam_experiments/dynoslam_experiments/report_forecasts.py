@@ -149,6 +149,29 @@ def forecast_goal_checks(runs: Sequence[BackendRun]) -> list[GoalCheck]:
     return checks
 
 
+def forecast_headline(runs: Sequence[BackendRun]) -> str | None:
+    """README's line on the graph's forecasts (full sensing): the stochastic GAT's Pred RMSE at 2 s against CVM's
+    on the same estimates and its 2-sigma coverage, with the goals' verdicts; None without those runs."""
+    checks = {check.goal: check for check in forecast_goal_checks(runs)}
+    full = by_sensing(runs).get('full', {})
+    horizon = HORIZONS[-1]
+    ratio = ratio_to_cvm(full, Method.GAT_STOCHASTIC, horizon)
+    if ratio is None or not same_estimates(full):
+        return None
+    summary = full[Method.GAT_STOCHASTIC].summary
+    rmse_check = next(c for goal, c in checks.items() if f'Pred RMSE {horizon.label} ≤' in goal)
+    calibration = summary.calibration.get(horizon)
+    coverage = ''
+    if calibration is not None:
+        coverage_check = next(c for goal, c in checks.items() if f'2σ coverage {horizon.label}' in goal)
+        coverage = (f'; 2σ coverage {100 * calibration.coverage[2].mean:.1f} % (ideal {100 * IDEAL_COVERAGE[2]:.1f} ± '
+                    f'{100 * GOALS.coverage_tolerance:.0f} %: {coverage_check.verdict})')
+    return (f"- Forecasts of the graph's pipeline (the backend on its CVM prior, the predictor forecasting its "
+            f'estimates), Pred RMSE at {horizon.label}: stochastic GAT {pred_rmse(summary, horizon).mean:.3f} m, '
+            f'{ratio:.3f} × CVM on the same estimates (goal ≤ {GOALS.stochastic_gat_pred_vs_cvm} × CVM: '
+            f'{rmse_check.verdict}){coverage}.')
+
+
 def forecasts_section(runs: Sequence[BackendRun]) -> list[str]:
     """Section 1b: a table per sensing, whether its rows share the estimates, then the goals."""
     horizons = [h.label for h in HORIZONS]

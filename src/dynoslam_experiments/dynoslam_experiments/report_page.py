@@ -726,6 +726,11 @@ def headline(results: ReportResults) -> list[str]:
                 f'{_percent(coverage(2, Horizon.TWO_S)(stochastic))} (ideal {100 * IDEAL_COVERAGE[2]:.1f} ± '
                 f'{100 * GOALS.coverage_tolerance:.0f} %: {coverage_check.verdict}).'
             )
+    if results.forecasts:
+        from dynoslam_experiments.report_forecasts import forecast_headline
+
+        line = forecast_headline(results.forecasts)
+        lines += [] if line is None else [line]
     table = closed_loop_table(results, 'slam', GOAL_CROWD)
     checks = closed_loop_goals(results)
     if table is not None and checks:
