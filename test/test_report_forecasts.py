@@ -128,3 +128,15 @@ def test_the_readme_headline_quotes_the_graphs_forecasts_with_their_verdicts(mee
     mixed = runs(True)
     mixed[2] = run('gat_stochastic', 0.7, robot=0.09)  # other estimates: no line
     assert forecast_headline(mixed) is None and forecast_headline([]) is None
+
+
+def test_the_page_names_the_inputs_its_sections_were_rendered_from() -> None:
+    from dynoslam_experiments.report_page import render
+
+    base = results(True)
+    settings = replace(base.settings, graph_eval=Path('g.json'), forecast_eval=(Path('a.json'), Path('b.json')))
+    page = render(replace(base, settings=settings, forecasts=runs(True)), [], [], '2026-01-01 00:00 UTC')
+    written = page.splitlines()[2]
+    assert written.startswith('Written by `dynoslam report --data /data/sim')
+    assert '--graph-eval g.json --forecast-eval a.json b.json`' in written and '--tracking-eval' not in written
+    assert "## 1b. Forecasts of the graph's default pipeline" in page

@@ -44,6 +44,7 @@ from dynoslam_experiments.report_runs import (
     FigureFile,
     MethodRun,
     ReportResults,
+    ReportSettings,
 )
 from dynoslam_experiments.run_results import ClosedLoopRun
 from dynoslam_experiments.slam_evaluation import (
@@ -702,6 +703,15 @@ def discussion(results: ReportResults) -> list[str]:
     return lines
 
 
+def _input_options(settings: ReportSettings) -> str:
+    """The command line's inputs that other commands wrote (graph-eval, tracking and forecast pages' JSON)."""
+    parts = [] if settings.graph_eval is None else [f'--graph-eval {settings.graph_eval}']
+    for option, paths in (('--tracking-eval', settings.tracking_eval), ('--forecast-eval', settings.forecast_eval)):
+        if paths:
+            parts.append(f'{option} {" ".join(str(path) for path in paths)}')
+    return ''.join(f' {part}' for part in parts)
+
+
 def headline(results: ReportResults) -> list[str]:
     """The few numbers README shows, with the verdicts of the goals they decide."""
     lines = []
@@ -799,7 +809,8 @@ def render(results: ReportResults, figures: Sequence[FigureFile], cards: Sequenc
         f'--closed-loop-episodes {settings.closed_loop_episodes} --closed-loop-crowds '
         f'{" ".join(c.option for c in settings.closed_loop_crowds)} --closed-loop-perceptions '
         f'{" ".join(settings.closed_loop_perceptions)} --closed-loop-seed {settings.closed_loop_seed} '
-        f'--workers {settings.workers}{" " + settings.engine.options if settings.engine.options else ""}` on '
+        f'--workers {settings.workers}{" " + settings.engine.options if settings.engine.options else ""}'
+        f'{_input_options(settings)}` on '
         f'{written} in '
         f'{wall.get("total", 0.0) / 60:.1f} min on {host.processor} ({host.cpus} cores, Python {host.python}); do '
         f'not edit by hand. Means over episodes with 95 % intervals; test split of the dataset, shipped weights. The '
