@@ -259,11 +259,11 @@ class GraphBuilder:
                                                                                          detection):
                 self.gated_priors += 1
                 velocity = None
-            if velocity is not None and detected and self._constant_velocity_when_detected(pedestrian, step, previous):
+            elif velocity is not None and detected and self._constant_velocity_when_detected(pedestrian, step,
+                                                                                             previous):
                 velocity = self._fallback_velocity(pedestrian, step, dt, previous, self.config.acceleration_std * dt)
-            velocity = velocity or self._fallback_velocity(
-                pedestrian, step, dt, previous, self.config.fallback_velocity_std
-            )
+            if velocity is None:
+                velocity = self._fallback_velocity(pedestrian, step, dt, previous, self.config.fallback_velocity_std)
             new.factors.add(self._learned_factor(pedestrian, step, dt, velocity, previous))
             _set_prediction(new.values, current, last_position + velocity.mean * dt)
         if not detected:

@@ -110,22 +110,42 @@ def _rows(runs: dict[Method, BackendRun]) -> list[list[str]]:
     return rows
 
 
+WHERE = "(online, the graph's default backend: CVM prior)"  # how the goal rows tell theirs from table 1's
+
+
+def deciding_runs(runs: Sequence[BackendRun]) -> dict[Method, BackendRun]:
+    """The full-sensing runs by forecaster, which decide the goals; none if they forecast different estimates."""
+    full = by_sensing(runs).get('full', {})
+    return full if same_estimates(full) else {}
+
+
+def pred_rmse_check(full: dict[Method, BackendRun], horizon: Horizon) -> GoalCheck:
+    """The stochastic GAT's Pred RMSE over CVM's at ``horizon`` against ``GOALS.stochastic_gat_pred_vs_cvm``."""
+    bound = GOALS.stochastic_gat_pred_vs_cvm
+    goal = f'stochastic GAT Pred RMSE {horizon.label} ≤ {bound} × CVM {WHERE}'
+    ratio = ratio_to_cvm(full, Method.GAT_STOCHASTIC, horizon)
+    return GoalCheck(goal, 'not run', None) if ratio is None else GoalCheck(goal, f'{ratio:.3f} ×', ratio <= bound)
+
+
+def coverage_check(full: dict[Method, BackendRun], level: int, horizon: Horizon) -> GoalCheck:
+    """The stochastic GAT's ``level``-sigma coverage at ``horizon`` within ``GOALS.coverage_tolerance`` of ideal."""
+    ideal, tolerance = IDEAL_COVERAGE[level], GOALS.coverage_tolerance
+    goal = f'stochastic GAT {level}σ coverage {horizon.label} = {100 * ideal:.1f} ± {100 * tolerance:.0f} % {WHERE}'
+    run = full.get(Method.GAT_STOCHASTIC)
+    calibration = None if run is None else run.summary.calibration.get(horizon)
+    if calibration is None:
+        return GoalCheck(goal, 'not run', None)
+    share = calibration.coverage[level].mean
+    return GoalCheck(goal, f'{100 * share:.1f} %', abs(share - ideal) <= tolerance)
+
+
 def forecast_goal_checks(runs: Sequence[BackendRun]) -> list[GoalCheck]:
     """The forecast goals on the default pipeline, decided by the full-sensing runs: the stochastic GAT's Pred RMSE
     over CVM's at each horizon, its mean against the deterministic GAT's, its coverage at every level."""
-    full = by_sensing(runs).get('full', {})
-    if full and not same_estimates(full):
-        full = {}  # forecasts of different estimates decide nothing
-    where = "(online, the graph's default backend: CVM prior)"
-    bound = GOALS.stochastic_gat_pred_vs_cvm
-    checks = []
-    for horizon in HORIZONS:
-        goal = f'stochastic GAT Pred RMSE {horizon.label} ≤ {bound} × CVM {where}'
-        ratio = ratio_to_cvm(full, Method.GAT_STOCHASTIC, horizon)
-        checks.append(GoalCheck(goal, 'not run', None) if ratio is None
-                      else GoalCheck(goal, f'{ratio:.3f} ×', ratio <= bound))
+    full = deciding_runs(runs)
+    checks = [pred_rmse_check(full, horizon) for horizon in HORIZONS]
     goal = (f'stochastic GAT mean no worse than the deterministic GAT, Pred RMSE {HORIZONS[-1].label} ≤ its upper '
-            f'95 % bound {where}')
+            f'95 % bound {WHERE}')
     if Method.GAT_STOCHASTIC in full and Method.GAT in full:
         stochastic, deterministic = (pred_rmse(full[m].summary, HORIZONS[-1]) for m in (Method.GAT_STOCHASTIC,
                                                                                         Method.GAT))
@@ -133,43 +153,27 @@ def forecast_goal_checks(runs: Sequence[BackendRun]) -> list[GoalCheck]:
         checks.append(GoalCheck(goal, shown, stochastic.mean <= deterministic.high))
     else:
         checks.append(GoalCheck(goal, 'not run', None))
-    tolerance = GOALS.coverage_tolerance
-    for level in GOALS.coverage_levels:
-        for horizon in HORIZONS:
-            ideal = IDEAL_COVERAGE[level]
-            share_goal = f'{100 * ideal:.1f} ± {100 * tolerance:.0f} %'
-            goal = f'stochastic GAT {level}σ coverage {horizon.label} = {share_goal} {where}'
-            run = full.get(Method.GAT_STOCHASTIC)
-            calibration = None if run is None else run.summary.calibration.get(horizon)
-            if calibration is None:
-                checks.append(GoalCheck(goal, 'not run', None))
-                continue
-            share = calibration.coverage[level].mean
-            checks.append(GoalCheck(goal, f'{100 * share:.1f} %', abs(share - ideal) <= tolerance))
+    checks += [coverage_check(full, level, horizon) for level in GOALS.coverage_levels for horizon in HORIZONS]
     return checks
 
 
 def forecast_headline(runs: Sequence[BackendRun]) -> str | None:
     """README's line on the graph's forecasts (full sensing): the stochastic GAT's Pred RMSE at 2 s against CVM's
     on the same estimates and its 2-sigma coverage, with the goals' verdicts; None without those runs."""
-    checks = {check.goal: check for check in forecast_goal_checks(runs)}
-    full = by_sensing(runs).get('full', {})
-    horizon = HORIZONS[-1]
+    full, horizon = deciding_runs(runs), HORIZONS[-1]
     ratio = ratio_to_cvm(full, Method.GAT_STOCHASTIC, horizon)
-    if ratio is None or not same_estimates(full):
+    if ratio is None:
         return None
     summary = full[Method.GAT_STOCHASTIC].summary
-    rmse_check = next(c for goal, c in checks.items() if f'Pred RMSE {horizon.label} ≤' in goal)
     calibration = summary.calibration.get(horizon)
     coverage = ''
     if calibration is not None:
-        coverage_check = next(c for goal, c in checks.items() if f'2σ coverage {horizon.label}' in goal)
         coverage = (f'; 2σ coverage {100 * calibration.coverage[2].mean:.1f} % (ideal {100 * IDEAL_COVERAGE[2]:.1f} ± '
-                    f'{100 * GOALS.coverage_tolerance:.0f} %: {coverage_check.verdict})')
+                    f'{100 * GOALS.coverage_tolerance:.0f} %: {coverage_check(full, 2, horizon).verdict})')
     return (f"- Forecasts of the graph's pipeline (the backend on its CVM prior, the predictor forecasting its "
             f'estimates), Pred RMSE at {horizon.label}: stochastic GAT {pred_rmse(summary, horizon).mean:.3f} m, '
             f'{ratio:.3f} × CVM on the same estimates (goal ≤ {GOALS.stochastic_gat_pred_vs_cvm} × CVM: '
-            f'{rmse_check.verdict}){coverage}.')
+            f'{pred_rmse_check(full, horizon).verdict}){coverage}.')
 
 
 def forecasts_section(runs: Sequence[BackendRun]) -> list[str]:

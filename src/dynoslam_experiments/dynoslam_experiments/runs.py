@@ -135,8 +135,8 @@ class BackendExperiment:
     @property
     def protocols(self) -> tuple[str, ...]:
         protocols = ('windowed', 'online') if self.protocol == 'both' else (self.protocol,)
-        learned = self.prior in LEARNED_MODELS or self.forecasts in LEARNED_MODELS  # the windowed one has no predictor
-        online_only = learned or self.association == 'none'  # nor an association
+        # the windowed protocol has no predictor (a learned prior is its own forecaster) and no association
+        online_only = self.forecasts in LEARNED_MODELS or self.association == 'none'
         return ('online',) if online_only else protocols
 
 

@@ -334,8 +334,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         experiment = _backend_experiment(args)
     except ValueError as error:
         raise SystemExit(f'dynoslam evaluate: {error}') from None
-    learned = args.prior in LEARNED_MODELS or experiment.forecasts in LEARNED_MODELS
-    if learned and args.protocol != 'online':
+    if experiment.forecasts in LEARNED_MODELS and args.protocol != 'online':
         print('[dynoslam evaluate] learned priors and forecasters: online protocol only (the windowed solver has no '
               'predictor)')
     from dynoslam_common.records import to_json
