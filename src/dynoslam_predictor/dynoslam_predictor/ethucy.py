@@ -20,14 +20,13 @@ import numpy as np
 
 from dynoslam_common.metrics import Calibration, coverage_and_nll
 from dynoslam_common.models import SHIPPED_MODELS, ModelName
-from dynoslam_predictor.interface import ForecastBatch, History, Predictor, Trajectories
+from dynoslam_predictor.interface import WEIGHTS_DIR, ForecastBatch, History, Predictor, Trajectories
 
 DT = 0.4  # [s] 2.5 Hz
 FRAME_STEP = 10  # frame ids per step
 OBSERVED, PREDICTED = 8, 12
 DATA_ENV = 'DYNOSLAM_ETHUCY'
 MODELS = tuple(m.value for m in SHIPPED_MODELS)
-WEIGHTS_DIR = Path(__file__).resolve().parent / 'weights'
 
 
 @dataclass(frozen=True)

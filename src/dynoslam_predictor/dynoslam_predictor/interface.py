@@ -9,11 +9,15 @@ what it returns.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
 from dynoslam_common.forecasts import PedestrianForecast
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / 'weights'
+"""The shipped weights and model cards (the ETH/UCY folds' in its ``ethucy_<fold>`` directories)."""
 
 
 @dataclass(frozen=True)

@@ -13,10 +13,10 @@ from dynoslam_common.models import ModelName
 from dynoslam_predictor.calibration import CovarianceCalibration, from_card
 from dynoslam_predictor.features import SceneState, state_from_positions
 from dynoslam_predictor.inference import NumpyRollout, TorchRollout
-from dynoslam_predictor.interface import ForecastBatch, History, Predictor
+from dynoslam_predictor.interface import WEIGHTS_DIR, ForecastBatch, History, Predictor
 from dynoslam_predictor.network import MotionNet, NetConfig, noise_with_silent_first
 
-WEIGHTS_DIR = Path(__file__).resolve().parent / 'weights'
+
 def last_velocities(positions: np.ndarray, dt: float, steps: int = 1) -> np.ndarray:
     """(P, 2) mean velocity over the last ``steps`` finite displacements of each track (at least one exists)."""
     displacements = np.diff(positions[:, -(steps + 1) :], axis=1) / dt
