@@ -10,6 +10,7 @@ from scipy.optimize import linear_sum_assignment
 
 from dynoslam_backend.graph import BackendConfig
 from dynoslam_backend.inputs import DetectionsInput, StepInput
+from dynoslam_backend.keys import is_landmark_key, is_robot, pedestrian_of
 from dynoslam_backend.slam import DynamicSlam
 from dynoslam_backend.tracking import SweepTracker
 from dynoslam_common.agent_ids import LANDMARK_ID_BASE, TRACK_ID_BASE, Association
@@ -49,7 +50,7 @@ def test_without_ids_the_tracks_and_posts_get_the_backends_ids_and_the_map_is_ri
     final = {p.pedestrian: p.position for p in estimates[-1].pedestrians if p.detected}
     assert len(tracker.moving & set(final)) == len(truth.ids)  # every pedestrian tracked, known to move
     landmarks = slam.landmark_estimates()
-    # a post is promoted after 10 detections (1 s): with ids all 8 are mapped in 4 s, without 7 (seed 6003)
+    # a post is promoted after 10 detections (1 s): with ids all 8 are mapped in 4 s, without as many (seed 6003)
     assert 6 <= len(landmarks) <= len(reference_slam.landmark_estimates())
     assert all(e.landmark >= LANDMARK_ID_BASE for e in landmarks)
     cost = np.linalg.norm(np.array([e.position for e in landmarks])[:, None] - truth.landmarks[None], axis=2)
@@ -58,6 +59,33 @@ def test_without_ids_the_tracks_and_posts_get_the_backends_ids_and_the_map_is_ri
     for found, truths in ((estimates, without.truth), (reference, with_ids.truth)):
         errors = [np.hypot(*(e.robot_pose[:2] - t.robot_pose[:2])) for e, t in zip(found, truths, strict=True)]
         assert max(errors) < 0.1  # [m] localised without ids as with them
+
+
+def test_a_promoted_posts_detections_count_once_and_a_rebuild_after_a_promotion_keeps_the_map(recordings) -> None:
+    """Without ids a post is a pedestrian track for its first 10 detections, then a landmark with those detections
+    as its history: the track's variables leave the graph, so once the posts are mapped the robot is as sure of
+    itself as with ids (kept, the same detections counted twice made it up to 5.6 % surer on this episode). The rebuild at step 39
+    comes after promotions whose history reaches 19 steps back, further than the two steps other factors do: it
+    used to name a robot pose the new smoother did not have, fail and restart without the map."""
+    with_ids, without = recordings
+    tracker, promoted, last_promotion = SweepTracker(), [], 0
+    slam = DynamicSlam(BackendConfig(), without.truth[0].robot_pose)
+    estimates = []
+    for index, step in enumerate(without.inputs):
+        estimates.append(tracker.update(slam, step))
+        promoted += list(tracker.last_association.promoted)
+        last_promotion = index if tracker.last_association.promoted else last_promotion
+    _, reference = run(with_ids, None)
+    assert len(promoted) == len(slam.landmark_estimates()) == 8
+    assert all(e.problems == [] for e in estimates)  # no failed update, no restart
+    installed = slam.smoother.getFactorsUnsafe()
+    keys = [key for i in range(installed.size()) if installed.at(i) is not None for key in installed.at(i).keys()]
+    pedestrian_keys = [key for key in keys if not (is_robot(key) or is_landmark_key(key))]
+    assert pedestrian_keys and not {pedestrian_of(key) for key in pedestrian_keys} & set(promoted)
+    ratio = [np.trace(e.robot_covariance[:2, :2]) / np.trace(r.robot_covariance[:2, :2])
+             for e, r in zip(estimates, reference, strict=True)]
+    assert min(ratio) > 0.99  # never surer than with ids (before a promotion, less sure: no landmark yet)
+    assert last_promotion < 30 and max(ratio[last_promotion:]) < 1.01  # once every post is mapped, as sure
 
 
 def test_a_reset_starts_the_association_over_and_never_reuses_an_id(recordings) -> None:

@@ -136,6 +136,8 @@ class NewVariables:
     values: gtsam.Values = field(default_factory=gtsam.Values)
     pedestrians: list[int] = field(default_factory=list)  # ids with a position variable at this step
     landmarks: list[int] = field(default_factory=list)  # static landmarks first seen at this step
+    earliest_step: int | None = None
+    """The oldest step a factor of this step touches beyond the two before it (a new landmark's history), or None."""
     detected: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     """Pedestrian -> its detection's world position (2,) [m] and covariance (2, 2) [m^2] at the predicted pose: the
     innovation gate's input, kept only while the gate is on (``BackendConfig.prior_gate``)."""
@@ -209,6 +211,9 @@ class GraphBuilder:
 
     def _add_detections(self, new: NewVariables, step: int, pose: gtsam.Pose2, detections: DetectionsInput) -> set[int]:
         detections, static = landmarks.split_detections(detections, self.config.landmark_ids)
+        history = [row[0] for landmark in set(static.ids.tolist()) - self.landmarks
+                   for row in self.landmark_history.get(landmark, [])]
+        new.earliest_step = min(history, default=None)
         new.landmarks += landmarks.add_landmark_detections(
             new.factors, new.values, self.landmarks, step, pose, static, self.config.huber_k, self.landmark_history
         )

@@ -32,7 +32,7 @@ system, numerical trouble) is logged and the smoother restarts from the last goo
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 
 import gtsam
@@ -126,10 +126,12 @@ class DynamicSlam:
         self.smoother = gtsam.ISAM2(params)
         self.keys_at: dict[int, list[int]] = {}  # step -> its variables still in the window
         self.factors_at: dict[int, gtsam.NonlinearFactorGraph] = {}  # step -> the factors it added
+        self.reach_at: dict[int, int] = {}  # step -> the oldest step its factors touch
         self.anchor = gtsam.NonlinearFactorGraph()  # marginal of the steps before the window
         self.frozen = gtsam.KeyList()  # keys whose linearisation point is fixed: every step up to frozen_through
         self.frozen_through = -1
         self.robot_last = False  # the elimination order until the next rebuild (see _groups)
+        self.forgotten: set[int] = set()  # pedestrians to take out of the graph at the next update
 
     def reset(self, initial_pose: tuple[float, float, float] | None = None) -> None:
         """Forget everything (for example when time jumps backwards); start again at ``initial_pose``."""
@@ -193,11 +195,13 @@ class DynamicSlam:
             for key in self.keys_at.get(key_step, []):
                 reeliminate.push_back(key)
         params = gtsam.ISAM2UpdateParams()
+        params.removeFactorIndices = self._take_out_forgotten()
         groups, last_group = self._groups(range(first_moving, step + 1))
         self._order_landmarks_last(groups, reeliminate, last_group, new.landmarks)
         params.constrainedKeys, params.noRelinKeys, params.extraReelimKeys = groups, self.frozen, reeliminate
         self.smoother.update(new.factors, new.values, params)
         self.factors_at[step] = new.factors
+        self.reach_at[step] = min(step - 2, step if new.earliest_step is None else new.earliest_step)
         self.pedestrians_at[step] = new.pedestrians
         if len(self.keys_at) >= self.config.window_steps + self.config.rebuild_period:
             self._rebuild(step - self.config.window_steps + 1)
@@ -282,8 +286,10 @@ class DynamicSlam:
         anchor = star_marginal(marginal, hub, list(leaves.values()), everything)
         kept = {s: k for s, k in self.keys_at.items() if s >= first}
         pedestrians = {s: p for s, p in self.pedestrians_at.items() if s >= first}
+        reach = {s: max(self.reach_at.get(s, s - 2), first) for s in factors}  # what reached further is removed
         self._new_smoother()
         self.keys_at, self.factors_at, self.pedestrians_at, self.anchor = kept, factors, pedestrians, anchor
+        self.reach_at = reach
         self.robot_last = self._prefers_robot_last(len(pedestrians[max(pedestrians)]))
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         graph.push_back(anchor)
@@ -313,6 +319,50 @@ class DynamicSlam:
             if landmark not in new:
                 reeliminate.push_back(landmark_key(landmark))
 
+    def forget_pedestrians(self, pedestrians: Iterable[int]) -> None:
+        """Take ``pedestrians`` out of the graph at the next update: their variables and every factor on them.
+
+        For a track the association has just promoted to a static landmark (``SweepAssociation.promoted``): its
+        detections in the window come back as the landmark's history (:meth:`add_landmark_history`), so kept as a
+        pedestrian's too, the same detections would inform the robot poses twice, and the robot's covariance would
+        be too small. Every static post is such a track, for its first ``AssociationConfig.static_steps``
+        detections. Its steps before the window stay in the marginal's centre (the robot pose), counted once,
+        and only its leaf, which tells the centre nothing, goes. The track does not coast on either
+        (``GraphBuilder.tracks``); ids without a variable are ignored.
+        """
+        known = {p for ids in self.pedestrians_at.values() for p in ids}
+        forgotten = set(pedestrians) & known
+        self.builder.tracks = {p: t for p, t in self.builder.tracks.items() if p not in forgotten}
+        self.forgotten |= forgotten
+
+    def _take_out_forgotten(self) -> list[int]:
+        """Slots of the smoother's factors on the forgotten pedestrians' variables (the update removes them, and
+        iSAM2 drops the variables left without a factor); the variables leave the window's books here."""
+        if not self.forgotten:
+            return []
+
+        def forgotten(key: int) -> bool:
+            return not (is_robot(key) or is_landmark_key(key)) and pedestrian_of(key) in self.forgotten
+
+        def touches(factor: gtsam.NonlinearFactor | None) -> bool:
+            return factor is not None and any(forgotten(key) for key in factor.keys())  # noqa: SIM118 (not a dict)
+
+        installed = self.smoother.getFactorsUnsafe()
+        slots = [slot for slot in range(installed.size()) if touches(installed.at(slot))]
+        self.keys_at = {step: [key for key in keys if not forgotten(key)] for step, keys in self.keys_at.items()}
+        self.pedestrians_at = {
+            step: [p for p in ids if p not in self.forgotten] for step, ids in self.pedestrians_at.items()
+        }
+        self.factors_at = {step: _without(graph, touches) for step, graph in self.factors_at.items()}
+        self.anchor = _without(self.anchor, touches)
+        frozen = gtsam.KeyList()
+        for key in self.frozen:
+            if not forgotten(key):
+                frozen.push_back(key)
+        self.frozen = frozen
+        self.forgotten = set()
+        return slots
+
     def add_landmark_history(self, history: Mapping[int, list[tuple[int, float, float, float, float]]]) -> None:
         """Earlier detections (step, range, bearing, range sigma, bearing sigma) of landmarks first seen at the
         next step (the association's newly static tracks); the steps that left the window are left out."""
@@ -326,8 +376,10 @@ class DynamicSlam:
     def _split_factors(self, first: int, removed: gtsam.NonlinearFactorGraph) -> dict[int, gtsam.NonlinearFactorGraph]:
         """Add to ``removed`` every factor touching a step before ``first``; return the others by step.
 
-        A factor of step s may reach back two steps (the learned prior's second difference), so only the two
-        kept steps after ``first`` can hold one.
+        A factor of step s reaches back two steps (the learned prior's second difference), or, for a landmark
+        first seen at s, to its oldest earlier detection (``reach_at``): only those steps are searched. Kept
+        whole, such a factor would name a robot pose the new smoother does not have (a landmark promoted in the
+        19 steps before a rebuild made it fail and restart without its map).
         """
         old = {key for s, keys in self.keys_at.items() if s < first for key in keys}
         kept: dict[int, gtsam.NonlinearFactorGraph] = {}
@@ -335,7 +387,7 @@ class DynamicSlam:
             if step <= first:
                 removed.push_back(graph)
                 continue
-            if step > first + 2:
+            if self.reach_at.get(step, step - 2) >= first:
                 kept[step] = graph
                 continue
             kept[step] = gtsam.NonlinearFactorGraph()
@@ -426,3 +478,15 @@ class DynamicSlam:
         """
         retired, self.retired = self.retired, []
         return retired
+
+
+def _without(
+    graph: gtsam.NonlinearFactorGraph, drop: Callable[[gtsam.NonlinearFactor | None], bool]
+) -> gtsam.NonlinearFactorGraph:
+    """The factors of ``graph`` that ``drop`` does not take (and no empty slots)."""
+    kept = gtsam.NonlinearFactorGraph()
+    for index in range(graph.size()):
+        factor = graph.at(index)
+        if factor is not None and not drop(factor):
+            kept.add(factor)
+    return kept

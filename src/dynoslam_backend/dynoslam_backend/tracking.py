@@ -12,7 +12,8 @@ The evaluation (``dynoslam evaluate --association none``), the closed loop (``dy
    ``TRACK_ID_BASE``, static landmarks from ``LANDMARK_ID_BASE`` (inside ``BackendConfig.landmark_ids``, so the
    graph makes them static Point2s);
 3. the earlier detections of a newly static track go to the SLAM (``add_landmark_history``) before the update,
-   so the landmark is anchored where it was first seen.
+   so the landmark is anchored where it was first seen, and the track's pedestrian variables leave the graph
+   (``forget_pedestrians``), so those detections are not counted twice.
 
 The associator's sweep index is the SLAM's step: both start at the first update and advance once per update.
 When the SLAM starts over (``reset`` after a time jump or a failure: no step yet), the association starts over
@@ -83,6 +84,7 @@ class SweepTracker:
             )
         association = self.associator.associate(detections, pose, covariance, dt)
         self._count_ids(association)
+        slam.forget_pedestrians(association.promoted)
         slam.add_landmark_history(association.landmark_history)
         estimate = slam.update(replace(step_input, detections=association.detections), velocity_priors)
         estimate.problems[:0] = problems
