@@ -64,9 +64,10 @@ def test_without_ids_the_tracks_and_posts_get_the_backends_ids_and_the_map_is_ri
 def test_a_promoted_posts_detections_count_once_and_a_rebuild_after_a_promotion_keeps_the_map(recordings) -> None:
     """Without ids a post is a pedestrian track for its first 10 detections, then a landmark with those detections
     as its history: the track's variables leave the graph, so once the posts are mapped the robot is as sure of
-    itself as with ids (kept, the same detections counted twice made it up to 5.6 % surer on this episode). The rebuild at step 39
-    comes after promotions whose history reaches 19 steps back, further than the two steps other factors do: it
-    used to name a robot pose the new smoother did not have, fail and restart without the map."""
+    itself as with ids (kept, the same detections counted twice made it up to 5.6 % surer on this episode). The
+    rebuild at step 39 comes after promotions whose history reaches 19 steps back, further than the two steps
+    other factors do: it used to name a robot pose the new smoother did not have, fail and restart without the
+    map."""
     with_ids, without = recordings
     tracker, promoted, last_promotion = SweepTracker(), [], 0
     slam = DynamicSlam(BackendConfig(), without.truth[0].robot_pose)
@@ -79,7 +80,7 @@ def test_a_promoted_posts_detections_count_once_and_a_rebuild_after_a_promotion_
     assert len(promoted) == len(slam.landmark_estimates()) == 8
     assert all(e.problems == [] for e in estimates)  # no failed update, no restart
     installed = slam.smoother.getFactorsUnsafe()
-    keys = [key for i in range(installed.size()) if installed.at(i) is not None for key in installed.at(i).keys()]
+    keys = [key for i in range(installed.size()) if installed.at(i) is not None for key in installed.at(i).keys()]  # noqa: SIM118
     pedestrian_keys = [key for key in keys if not (is_robot(key) or is_landmark_key(key))]
     assert pedestrian_keys and not {pedestrian_of(key) for key in pedestrian_keys} & set(promoted)
     ratio = [np.trace(e.robot_covariance[:2, :2]) / np.trace(r.robot_covariance[:2, :2])
