@@ -249,7 +249,7 @@ def test_train_command_fine_tunes_on_estimated_histories(directory: Path, tmp_pa
     import json
 
     from dynoslam_experiments.estimated import HistoryWindows
-    from dynoslam_predictor.training import TrainingConfig, save, train
+    from dynoslam_predictor.training import Selection, TrainingConfig, save, train
     from dynoslam_tools.commands.train import run as run_train
 
     small = TrainingConfig(
@@ -262,10 +262,12 @@ def test_train_command_fine_tunes_on_estimated_histories(directory: Path, tmp_pa
     args = argparse.Namespace(
         model='gat', data=directory, seed=1, out=tmp_path / 'tuned', limit=None, val_fraction=0.5, test_windows=0,
         max_minutes=1.0, max_steps=3, threads=1, no_progress=True, histories='estimated', init=tmp_path / 'init',
-        learning_rate=1e-4, workers=1, engine='local', ray_address=None,
+        learning_rate=1e-4, workers=1, engine='local', ray_address=None, select=Selection.RMSE_HORIZON,
     )
     tuned = run_train(args)
     assert tuned['training']['horizon'] == 5 and tuned['training']['learning_rate'] == 1e-4
+    assert tuned['training']['selection'] == 'rmse_horizon' and 'best_val_rmse_horizon' in tuned['log']
+    assert tuned['provenance']['command'][-4:-2] == ['--select', 'rmse_horizon']  # its reproduce command too
     assert tuned['data']['histories'] == 'estimated' and tuned['data']['train_seeds'] == '1'
     assert tuned['data']['initialised_from']['card'].endswith('init/gat.json')
     assert tuned['log']['steps'] == 3

@@ -12,7 +12,7 @@ from predictor_helpers import simulate_trajectories
 
 from dynoslam_predictor.evaluation import Windows, evaluate
 from dynoslam_predictor.models import GatPredictor, load_predictor
-from dynoslam_predictor.training import TrainingConfig, save, train
+from dynoslam_predictor.training import Selection, TrainingConfig, card_config, save, train
 
 torch.set_num_threads(1)
 
@@ -51,6 +51,20 @@ def test_training_is_seeded(scenes: list) -> None:
     second, _ = train('mlp', scenes[:1], scenes[1:], seed=5, config=config, progress=False)
     for a, b in zip(first.net.state_dict().values(), second.net.state_dict().values(), strict=True):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
+
+
+def test_selection_by_the_rmse_at_the_horizon_keeps_its_best_state_and_the_card_says_so(scenes: list) -> None:
+    config = TrainingConfig(horizon=10, max_steps=30, eval_every=10, batch_size=8, val_windows=40, noise_steps=0,
+                            calibrate=False, learning_rate=5e-3, selection=Selection.RMSE_HORIZON)
+    _, card = train('gat', scenes, scenes, seed=0, config=config, progress=False)
+    validation = card['metrics']['validation']
+    assert card['log']['best_val_rmse_horizon'] == pytest.approx(validation['rmse_1.0s'])  # horizon 10 = 1 s
+    assert 'best_val_ade' not in card['log']
+    stored = json.loads(json.dumps(card))
+    assert stored['training']['selection'] == 'rmse_horizon'
+    assert card_config(stored).selection is Selection.RMSE_HORIZON
+    del stored['training']['selection']  # a card from before the option was early-stopped by the ADE
+    assert card_config(stored).selection is Selection.ADE
 
 
 def test_the_network_turns_with_the_scene_so_rotation_augmentation_only_teaches_still_agents(scenes: list) -> None:

@@ -1,7 +1,7 @@
 """Training of the MLP and GAT motion models: multi-step rollout loss, early stopping, noise calibration.
 
 1. Mean: teacher-free rollouts of ``train_horizon`` steps from random (scene, step) windows, MSE of the
-   positions, Adam, early stopping on the validation ADE.
+   positions, Adam, early stopping on the validation ADE (or, ``selection``, the RMSE at the horizon).
 2. Noise: the noise head alone, by the Gaussian NLL of the true positions under the per-step mean and
    covariance of ``noise_samples`` Monte-Carlo rollouts (reparameterised, so gradients pass the samples).
 3. Calibration: one global scale of the noise so the validation coverage of the 2-sigma ellipses (by default;
@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import copy
+import enum
 import json
 import sys
 import time
@@ -55,6 +56,17 @@ TrainingData = Sequence[Trajectories] | WindowSource  # true tracks, or ready wi
 STREAM_INIT, STREAM_MEAN_WINDOWS, STREAM_NOISE_WINDOWS, STREAM_NLL_NOISE, STREAM_ROTATION = range(5)
 
 
+class Selection(enum.StrEnum):
+    """The validation score early stopping keeps the best state by."""
+
+    ADE = 'ade'  # mean displacement over the horizon
+    RMSE_HORIZON = 'rmse_horizon'
+    """RMSE at the horizon (2 s), the SLAM forecaster's goal. Measured (issue 14, Dec 17): the shipped GAT
+    fine-tuned further on the estimated histories of train seeds 0-4949 at learning rate 2e-4, kept by it on
+    4950-5499, reached a test 2-s ratio to CVM of 0.747 on the estimated histories of 5500-5999 (the shipped
+    one: 0.755, kept by the ADE); its ADE did not move (0.456 against 0.457)."""
+
+
 @dataclass(frozen=True)
 class TrainingConfig:
     """Hyper-parameters of one training run (all stored in the model card)."""
@@ -83,6 +95,7 @@ class TrainingConfig:
     num_samples: int = 20  # Monte-Carlo samples of the stochastic forecast (its default, and the calibration's)
     metric_times: tuple[float, ...] = (1.0, 2.0)  # [s]
     rotation_augmentation: bool = False  # turn each training window by a uniform random angle (own stream)
+    selection: Selection = Selection.ADE  # the validation score of early stopping
 
     def network(self, model: str) -> NetConfig:
         """The architecture of ``model`` ('mlp' or 'gat')."""
@@ -243,7 +256,10 @@ class Trainer:
         return batch.rotated(self.rotations.uniform(-np.pi, np.pi, size))
 
     def _validate(self) -> float:
-        return evaluate(self.net, self.val, self.val_rows, self.config.metric_times)['ade']
+        metrics = evaluate(self.net, self.val, self.val_rows, self.config.metric_times)
+        if self.config.selection is Selection.ADE:
+            return metrics['ade']
+        return metrics[f'rmse_{self.val.horizon * self.val.dt:.1f}s']
 
     def fit_mean(self) -> dict[str, float | int | str]:
         """Optimise the velocity head and encoders with early stopping; restore the best validation state.
@@ -259,14 +275,14 @@ class Trainer:
         step, stopped_by, losses = fit_with_early_stopping(
             lambda: rollout_loss(self.net, self._random_batch(self.mean_windows, config.batch_size)),
             parameters, optimiser, self._validate, stopping,
-            config.max_steps, config.eval_every, config.max_minutes, bar, 'val_ade',
+            config.max_steps, config.eval_every, config.max_minutes, bar, f'val_{config.selection}',
         )
         stopping.restore()
         return {
             'steps': step,
             'best_step': stopping.best_step,
             'stopped_by': stopped_by,
-            'best_val_ade': float(stopping.best),
+            f'best_val_{config.selection}': float(stopping.best),
             'first_train_loss': float(np.mean(losses[:10])),
             'final_train_loss': float(np.mean(losses[-10:])),
         }
@@ -396,7 +412,8 @@ def card_config(card: dict) -> TrainingConfig:
     """The training configuration stored in a model card."""
     stored = card['training']
     tuples = {key: tuple(stored[key]) for key in ('metric_times', 'calibration_levels') if key in stored}
-    return TrainingConfig(**{**stored, **tuples})
+    selection = {'selection': Selection(stored.get('selection', Selection.ADE))}  # cards before it: the ADE
+    return TrainingConfig(**{**stored, **tuples, **selection})
 
 
 def card_validation_metrics(predictor: LearnedPredictor, card: dict, val: TrainingData) -> dict:

@@ -26,7 +26,7 @@ from dynoslam_predictor.provenance import (
     weights_sha256,
 )
 from dynoslam_predictor.scoring import score
-from dynoslam_predictor.training import MODELS, TrainingConfig, card_config, save, test_metrics, train
+from dynoslam_predictor.training import MODELS, Selection, TrainingConfig, card_config, save, test_metrics, train
 from dynoslam_tools.arguments import (
     budget_minutes,
     non_negative_int,
@@ -90,6 +90,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         '--learning-rate', type=positive_float, help='default: the configuration\'s (or the init card\'s)'
     )
+    parser.add_argument(
+        '--select', type=Selection, choices=list(Selection), default=None,
+        help="the validation score early stopping keeps the best state by: 'ade' or 'rmse_horizon' (the RMSE at "
+        "2 s); default: the configuration's (or the init card's), the ADE",
+    )
     parser.add_argument('--euler-steps', type=positive_int, default=FlowConfig.euler_steps,
                         help=f'{FLOW}: Euler steps of a sample')
     parser.add_argument('--base', choices=BASES, default=FlowConfig.base,
@@ -121,6 +126,8 @@ def command_line(args: argparse.Namespace) -> list[str]:
         argv += ['--init', repository_relative(args.init)]
     if args.learning_rate is not None:
         argv += ['--learning-rate', repr(args.learning_rate)]
+    if args.select is not None:
+        argv += ['--select', str(args.select)]
     if args.model == FLOW:
         if args.init is None:
             argv += ['--init', repository_relative(WEIGHTS_DIR)]
@@ -170,6 +177,7 @@ def _train_and_test(args: argparse.Namespace) -> dict:
         max_minutes=args.max_minutes,
         max_steps=args.max_steps,
         learning_rate=args.learning_rate or config.learning_rate,
+        selection=args.select or config.selection,
     )
     extraction = ExtractionConfig(config.history, config.horizon)
     if args.histories == 'estimated':
