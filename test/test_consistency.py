@@ -111,3 +111,7 @@ def test_nees_summary_bounds_take_the_episodes_as_the_samples_and_give_the_verdi
     # four episodes that agree: SE 0.065, bounds 3 -/+ 0.21
     assert NeesSummary.of([4.0, 4.2, 4.1, 3.9], [100] * 4, 3).verdict is Consistency.OVERCONFIDENT
     assert NeesSummary.of([2.0, 2.2, 2.1, 1.9], [100] * 4, 3).verdict is Consistency.UNDERCONFIDENT
+    # one diverging episode of four: pooled 17.25, its own scatter makes the bounds 3 -/+ 45: nothing can be told
+    diverging = NeesSummary.of([3.0, 3.1, 2.9, 60.0], [100] * 4, 3)
+    assert diverging.bounds95[0] < 0 < diverging.pooled - 3 < diverging.bounds95[1] - 3
+    assert diverging.verdict is Consistency.INCONCLUSIVE

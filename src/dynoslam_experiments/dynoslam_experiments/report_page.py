@@ -189,7 +189,8 @@ NEES_EXPLANATION = (
     'error), so the bounds take the episodes as the independent samples: dof ± t · SE with SE the standard error '
     'of the pooled mean over episodes (the chi-square bounds of all values as if independent would be several '
     'times too tight). Above the bound the covariance is too small for the errors (overconfident): a planner '
-    'keeping the ellipses clear keeps too little clearance.'
+    'keeping the ellipses clear keeps too little clearance. Where the episodes scatter so much that the lower '
+    'bound reaches 0 (a few diverging), no pooled mean could be told from a consistent one\'s: inconclusive.'
 )
 
 

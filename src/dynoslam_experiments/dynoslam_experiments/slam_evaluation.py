@@ -230,6 +230,10 @@ class Consistency(enum.StrEnum):
     CONSISTENT = 'consistent'
     OVERCONFIDENT = 'overconfident'  # above the upper bound: errors larger than the covariance says
     UNDERCONFIDENT = 'underconfident'  # below the lower bound: the covariance is larger than the errors
+    INCONCLUSIVE = 'inconclusive'
+    """The bounds reach 0: the episodes scatter so much (a few diverging) that no pooled mean could be told from a
+    consistent one's, however far off (gat_flow's degraded row once read 41.8 against 3, "consistent", bounds
+    [-58, 64])."""
 
 
 @dataclass(frozen=True)
@@ -256,7 +260,8 @@ class NeesSummary:
     def __post_init__(self) -> None:
         low, high = self.bounds95
         verdict = (
-            Consistency.OVERCONFIDENT if self.pooled > high
+            Consistency.INCONCLUSIVE if low <= 0.0
+            else Consistency.OVERCONFIDENT if self.pooled > high
             else Consistency.UNDERCONFIDENT if self.pooled < low else Consistency.CONSISTENT
         )
         object.__setattr__(self, 'verdict', verdict)
