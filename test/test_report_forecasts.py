@@ -108,6 +108,10 @@ def test_the_experiments_and_the_command_line_default_to_the_backends_learned_pr
     default = BackendConfig().learned_prior_steps.value
     assert BackendExperiment().learned_prior_steps == default
     assert build_parser().parse_args(['evaluate']).learned_prior_steps == default
+    relinearize = BackendConfig().relinearize_steps  # the light module cannot import it: the same literal
+    assert BackendExperiment().relinearize_steps == relinearize
+    assert build_parser().parse_args(['evaluate']).relinearize_steps == relinearize
+    assert build_parser().parse_args(['evaluate']).split == BackendExperiment().split == 'test'
 
 
 def test_the_report_adds_the_section_goals_to_its_goal_table() -> None:

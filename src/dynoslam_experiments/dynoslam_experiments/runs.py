@@ -97,12 +97,13 @@ def map_with_progress[T](
 
 @dataclass(frozen=True)
 class BackendExperiment:
-    """``dynoslam evaluate``: a motion prior over seeded episodes (simulated, or a dataset's test split)."""
+    """``dynoslam evaluate``: a motion prior over seeded episodes (simulated, or a dataset's test or train split)."""
 
     prior: str = 'cvm'
     episodes: int = 100
-    seed: int = 0
+    seed: int = 0  # the first seed; with ``data``, the first of ``split``'s seeds from this one on
     data: Path | None = None
+    split: str = 'test'  # with ``data``: 'test', or 'train' to tune on episodes no figure is reported from
     protocol: str = 'both'  # windowed, online or both (learned priors: online only)
     window: int = 20
     huber: float = 0.0
@@ -116,6 +117,7 @@ class BackendExperiment:
     prior_covariance: str = 'forecast'  # a learned prior's covariance (``priors.PriorCovariance``)
     prior_gate: float = 0.0  # innovation gate of a learned prior (``BackendConfig.prior_gate``; 0: off)
     learned_prior_steps: str = 'undetected'  # where a learned prior applies (``graph.LearnedPriorSteps``)
+    relinearize_steps: int = 1  # newest steps whose linearisation points may move (as BackendConfig's default)
     # the model whose forecasts of the estimates are scored, when it is not the prior: with prior 'cvm' this is the
     # node graph's default pipeline (the backend's own CVM prior, the motion predictor forecasting its estimates)
     forecaster: str | None = None
@@ -156,7 +158,8 @@ def run_backend(experiment: BackendExperiment) -> tuple[list[EpisodeMetrics], Ba
     config = EvaluationConfig(
         backend=BackendConfig(motion_prior=prior, window_steps=experiment.window, huber_k=experiment.huber,
                               prior_gate=experiment.prior_gate,
-                              learned_prior_steps=LearnedPriorSteps(experiment.learned_prior_steps)),
+                              learned_prior_steps=LearnedPriorSteps(experiment.learned_prior_steps),
+                              relinearize_steps=experiment.relinearize_steps),
         sensors=sensors,
         num_pedestrians=experiment.pedestrians,
         protocols=experiment.protocols,
@@ -167,7 +170,10 @@ def run_backend(experiment: BackendExperiment) -> tuple[list[EpisodeMetrics], Ba
     if experiment.data:
         from dynoslam_experiments.dataset import load_recording, split_seeds
 
-        seeds = split_seeds(experiment.data, 'test')[: experiment.episodes]
+        seeds = [seed for seed in split_seeds(experiment.data, experiment.split) if seed >= experiment.seed]
+        seeds = seeds[: experiment.episodes]
+        if not seeds:
+            raise ValueError(f'{experiment.data}: no {experiment.split} episode from seed {experiment.seed} on')
         load_recording = partial(load_recording, experiment.data, sensors=sensors)
     if experiment.forecasts in LEARNED_MODELS:  # the learned prior, or a learned forecaster beside the CVM prior
         from dynoslam_backend.priors import PriorConfig, PriorCovariance
@@ -178,7 +184,9 @@ def run_backend(experiment: BackendExperiment) -> tuple[list[EpisodeMetrics], Ba
     episode = partial(evaluate_episode, config=config, make_forecaster=make_forecaster, load_recording=load_recording)
     label = f'evaluate {experiment.prior}' + (f', forecasts {experiment.forecaster}' if experiment.forecaster else '')
     results = map_with_progress(episode, seeds, experiment.workers, label, experiment.engine)
-    source = f'dataset {experiment.data} (test split)' if experiment.data else 'simulated (go-to-goal robot)'
+    source = 'simulated (go-to-goal robot)'
+    if experiment.data:
+        source = f'dataset {experiment.data} ({experiment.split} split)'
     return results, BackendRun(experiment, source, (seeds[0], seeds[-1]), summarize(results, config.backend),
                                Machine.here())
 

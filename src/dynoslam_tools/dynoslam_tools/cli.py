@@ -323,6 +323,7 @@ def _backend_experiment(args: argparse.Namespace) -> Any:
         miss_probability=args.miss_probability, workers=args.workers, engine=engine_config(args),
         landmarks=args.landmarks, association=args.association, prior_covariance=args.prior_covariance,
         prior_gate=args.prior_gate, forecaster=args.forecaster, learned_prior_steps=args.learned_prior_steps,
+        split=args.split, relinearize_steps=args.relinearize_steps,
     )
 
 
@@ -610,6 +611,11 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
                           help='where a learned prior applies: only where the pedestrian is not detected (default; '
                           'detected steps get constant velocity), or every step (graph.LearnedPriorSteps)')
     evaluate.add_argument('--data', type=Path, help="episodes of this dataset's test split instead of simulating")
+    evaluate.add_argument('--split', choices=['test', 'train'], default='test',
+                          help="with --data: the split's episodes from --seed on (train: to tune the backend on "
+                          'episodes no reported figure comes from)')
+    evaluate.add_argument('--relinearize-steps', type=positive_int, default=1,
+                          help='newest steps whose linearisation points may still move (BackendConfig)')
     evaluate.add_argument('--protocol', choices=['windowed', 'online', 'both'], default='both')
     evaluate.add_argument('--window', type=positive_int, default=20, help='window length in steps')
     evaluate.add_argument(
