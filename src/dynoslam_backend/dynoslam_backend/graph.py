@@ -92,8 +92,8 @@ class BackendConfig:
     docs/results/backend_cvm_train_4950_relinearize_{1,3,5}.md): N = 1 / 3 / 5 give robot RMSE 0.0803 / 0.0776 /
     0.0771 m and pooled robot NEES 3.56 / 3.43 / 3.38 (the 1-step one just above its bound 3.55: slightly
     overconfident, as in RESULTS §3a), pedestrian LM RMSE 0.124 / 0.124 / 0.123 m, for an update median of 4.8 /
-    7.3 / 7.6 ms and p95 12 / 26 / 25 ms. On the simulated validation episodes (go-to-goal robot, less drift) the
-    three agree to 0.1 mm. 1 stays: the backend's per-tick margin on slow machines is worth more than 3 %.
+    7.3 / 7.6 ms and p95 12 / 26 / 25 ms. 1 stays: the backend's per-tick margin on slow machines is worth more
+    than 3 %.
     """
     landmark_ids: tuple[int, int] = (LANDMARK_ID_BASE, CLUTTER_ID_BASE)  # [low, high): static landmarks; (0, 0): none
     prior_gate: float = 0.0
