@@ -73,6 +73,31 @@ def test_crossing_pedestrians_keep_their_ids_and_a_post_becomes_a_landmark() -> 
     assert np.linalg.norm(associator.tracks[landmark].position - post) < 0.1
 
 
+def test_a_landmark_missed_in_view_is_removed_and_one_out_of_view_or_with_an_unknown_sensor_is_kept() -> None:
+    """A pedestrian standing still for 1 s is promoted like a post; when it walks off, its landmark is in view and
+    not detected: the association ends it after ``landmark_misses`` sweeps, only with the sensor's range and field
+    of view known. A real post out of view (the robot turned around) is kept however long it is not seen."""
+    rng = np.random.default_rng(5)
+    phantom, post = np.array([3.0, 0.5]), np.array([5.0, -1.0])
+    facing, turned = np.zeros(3), np.array([0.0, 0.0, np.pi])  # +x, then -x: both points behind (120 degrees)
+    phases = [(15, facing, [phantom, post]), (15, facing, [post]), (30, turned, [])]  # sweeps, pose, seen
+    for config, removed in ((AssociationConfig(sensor_range=10.0, sensor_field_of_view=2.0 * np.pi / 3.0), True),
+                            (AssociationConfig(), False)):
+        associator, deaths, step = Associator(config), [], 0
+        for sweeps, pose, seen in phases:
+            for _ in range(sweeps):
+                detections = sweep(np.array(seen).reshape(-1, 2), pose, rng)
+                result = associator.associate(detections, pose, POSE_COVARIANCE, DT if step else 0.0)
+                deaths += [(step, i) for i in result.deaths if i >= LANDMARK_ID_BASE]
+                step += 1
+        positions = [associator.tracks[i].position for i in sorted(associator.landmarks)]
+        if removed:  # the phantom, after 10 sweeps in view without a detection; the post kept behind the robot
+            assert [s for s, _ in deaths] == [15 + config.landmark_misses - 1]
+            assert len(positions) == 1 and np.linalg.norm(positions[0] - post) < 0.1
+        else:
+            assert deaths == [] and len(positions) == 2
+
+
 def test_the_assignment_is_globally_optimal_not_greedy() -> None:
     associator = Associator()
     associator.associate(sweep(np.array([[5.0, 0.0], [5.0, 1.0]])), np.zeros(3), POSE_COVARIANCE, 0.0)

@@ -100,6 +100,21 @@ def test_launch_association_none_sets_both_nodes_and_an_override_wins(monkeypatc
     assert [c['hsfm_sim'].count('association:=none') for c in commands] == [1, 0, 0]
     assert [c['dynamic_slam'].count('association:=none') for c in commands] == [1, 1, 0]
     assert all(c['dynamic_slam'].count('association:=') == c['hsfm_sim'].count('association:=') == 1 for c in commands)
+    # the backend gets the simulator's view (for a landmark seen missing), also when the simulator's is overridden
+    assert all('sensor_range:=10.0' in c['dynamic_slam'] for c in commands)
+    assert main([*common, '--association', 'none', '-p', 'hsfm_sim.field_of_view:=2.0']) == 0
+    assert 'sensor_field_of_view:=2.0' in ' '.join(next(s for s in launched[-1] if s.name == 'dynamic_slam').command)
+
+
+def test_the_backends_view_of_the_sensor_is_checked_and_0_means_unknown() -> None:
+    from dynoslam_backend.dynamic_slam_node import association_config
+
+    assert association_config(0.0, 6.283185307179586).sensor_range is None  # the yaml's default: landmarks kept
+    view = association_config(10.0, 2.0)
+    assert view.sensor_range == 10.0 and view.sensor_field_of_view == 2.0
+    for bad in ((-1.0, 2.0), (10.0, 0.0), (10.0, 7.0)):
+        with pytest.raises(ValueError, match='sensor_range must be >= 0'):
+            association_config(*bad)
 
 
 def test_a_backend_left_at_ids_warns_about_a_sweep_without_ids(ros_context) -> None:

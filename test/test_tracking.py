@@ -10,7 +10,7 @@ from scipy.optimize import linear_sum_assignment
 
 from dynoslam_backend.graph import BackendConfig
 from dynoslam_backend.inputs import DetectionsInput, StepInput
-from dynoslam_backend.keys import is_landmark_key, is_robot, pedestrian_of
+from dynoslam_backend.keys import is_landmark_key, is_robot, landmark_key, pedestrian_of
 from dynoslam_backend.slam import DynamicSlam
 from dynoslam_backend.tracking import SweepTracker
 from dynoslam_common.agent_ids import LANDMARK_ID_BASE, TRACK_ID_BASE, Association
@@ -87,6 +87,31 @@ def test_a_promoted_posts_detections_count_once_and_a_rebuild_after_a_promotion_
              for e, r in zip(estimates, reference, strict=True)]
     assert min(ratio) > 0.99  # never surer than with ids (before a promotion, less sure: no landmark yet)
     assert last_promotion < 30 and max(ratio[last_promotion:]) < 1.01  # once every post is mapped, as sure
+
+
+def test_a_forgotten_landmark_leaves_the_map_at_once_and_the_graph_at_the_next_rebuild() -> None:
+    """Forgotten after the first rebuild (step 39), a post is in the window's factors and in the marginal of the
+    steps before: the window's factors go at the next update, the marginal's at the rebuild of step 59, which
+    marginalises it out. The association's track is dropped as well, as when it ended the landmark itself."""
+    recording = simulate(SEED, EvaluationConfig(max_duration=7.0, sensors=SensorConfig(association=Association.NONE)))
+    tracker = SweepTracker()
+    slam = DynamicSlam(BackendConfig(), recording.truth[0].robot_pose)
+    estimates, target, key = [], None, None
+    for index, step in enumerate(recording.inputs):
+        estimates.append(tracker.update(slam, step))
+        if index == 45:
+            target = min(slam.builder.landmarks)
+            key = landmark_key(target)
+            del tracker.associator.tracks[target]
+            slam.forget_landmarks([target, 999])  # an unknown id is ignored
+        elif index == 46:
+            assert target not in {e.landmark for e in slam.landmark_estimates()}
+            assert slam.retired_landmarks == {target} and slam.smoother.calculateEstimate().exists(key)
+    assert len(recording.inputs) > 60 and all(e.problems == [] for e in estimates)
+    assert not slam.retired_landmarks and not slam.smoother.calculateEstimate().exists(key)
+    errors = [np.hypot(*(e.robot_pose[:2] - t.robot_pose[:2])) for e, t in zip(estimates, recording.truth,
+                                                                                strict=True)]
+    assert max(errors) < 0.1
 
 
 def test_a_reset_starts_the_association_over_and_never_reuses_an_id(recordings) -> None:

@@ -74,6 +74,15 @@ class AssociationConfig:
     moving_fit_points: int = 3  # detections the velocity fit needs
     track_id_base: int = TRACK_ID_BASE
     landmark_id_base: int = LANDMARK_ID_BASE
+    sensor_range: float | None = None
+    """[m] The sensor's range, with ``sensor_field_of_view``: a landmark inside it (by ``view_margin``) and not
+    detected for ``landmark_misses`` sweeps in a row is removed (the ``deaths`` of that sweep). None: unknown,
+    every landmark is kept. Why: a pedestrian standing still for the static test's second is promoted like a
+    post and, once it walks off, stays on the map as a phantom post a planner keeps clear of (measured, closed
+    loop without ids, seeds 6059 and 6063: a phantom 3.8 m from every post each, the robot timed out)."""
+    sensor_field_of_view: float = 2.0 * math.pi  # [rad] full width, centred on the robot's heading
+    landmark_misses: int = 10  # in view, undetected: a real post at the degraded sensor's 30 % misses: 0.3^10
+    view_margin: float = 0.5  # [m] inside the range (and 0.1 rad inside the field of view) to count as in view
 
 
 class TrackKind(enum.Enum):
@@ -190,7 +199,7 @@ class Associator:
             track.history = [*track.history[-(self.config.history_steps - 1) :], self._row(detections, column)]
             matched.add(track.id)
             ids[column] = track.id
-        deaths = self._miss([t for t in tracks if t.id not in matched])
+        deaths = self._miss([t for t in tracks if t.id not in matched], np.asarray(pose, dtype=float))
         births = []
         for column in np.flatnonzero(ids == 0):
             track = self._birth(points[column], noises[column])
@@ -281,15 +290,31 @@ class Associator:
             and float(np.hypot(*track.mean[2:])) < c.static_speed
         )
 
-    def _miss(self, missed: list[AssociatedTrack]) -> list[int]:
+    def _miss(self, missed: list[AssociatedTrack], pose: np.ndarray) -> list[int]:
+        """Count the misses; end the tracks (and the landmarks seen missing: ``sensor_range``) at their limit."""
+        c = self.config
         deaths = []
         for track in missed:
+            if track.kind is TrackKind.STATIC and not self._in_view(track.position, pose):
+                continue  # out of view: a landmark's miss says nothing (its count goes on when it is back)
             track.misses += 1
-            limit = {TrackKind.TENTATIVE: self.config.tentative_misses, TrackKind.CONFIRMED: self.config.max_missed}
-            if track.kind in limit and track.misses >= limit[track.kind]:
+            limit = {TrackKind.TENTATIVE: c.tentative_misses, TrackKind.CONFIRMED: c.max_missed,
+                     TrackKind.STATIC: c.landmark_misses}
+            if track.misses >= limit[track.kind]:
                 del self.tracks[track.id]
                 deaths.append(track.id)
         return deaths
+
+    def _in_view(self, point: np.ndarray, pose: np.ndarray) -> bool:
+        """Whether the sensor at ``pose`` (x, y, theta) would see ``point`` (map frame), well inside its range and
+        field of view; never when the range is unknown."""
+        c = self.config
+        if c.sensor_range is None:
+            return False
+        offset = point - pose[:2]
+        bearing = math.remainder(math.atan2(offset[1], offset[0]) - pose[2], 2.0 * math.pi)
+        inside = abs(bearing) <= 0.5 * c.sensor_field_of_view - 0.1 or c.sensor_field_of_view >= 2.0 * math.pi
+        return bool(np.hypot(*offset) <= c.sensor_range - c.view_margin and inside)
 
     def _birth(self, point: np.ndarray, noise: np.ndarray) -> AssociatedTrack:
         covariance = np.zeros((4, 4))

@@ -20,6 +20,7 @@ the first estimate; the output QoS keeps that many steps (``OUTPUT_DEPTH``) so t
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -33,6 +34,7 @@ from rclpy.task import Future
 from visualization_msgs.msg import MarkerArray
 
 from dynoslam_backend import messages
+from dynoslam_backend.association import AssociationConfig
 from dynoslam_backend.forecast import cvm_forecast
 from dynoslam_backend.graph import BackendConfig, LearnedPriorSteps, MotionPrior, VelocityPrior
 from dynoslam_backend.inputs import StepInput
@@ -81,6 +83,14 @@ def backend_config(p: dict[str, Any]) -> BackendConfig:
         learned_prior_steps=LearnedPriorSteps(p['learned_prior_steps']),
         landmark_ids=tuple(p['landmark_ids']),
     )
+
+
+def association_config(sensor_range: float, field_of_view: float) -> AssociationConfig:
+    """The association of ``association: none`` with the sensor's view (range 0: unknown, landmarks kept)."""
+    if sensor_range < 0.0 or not 0.0 < field_of_view <= 2.0 * math.pi + 1e-9:
+        raise ValueError(f'sensor_range must be >= 0 and sensor_field_of_view in (0, 2 pi], got {sensor_range}, '
+                         f'{field_of_view}')
+    return AssociationConfig(sensor_range=sensor_range or None, sensor_field_of_view=min(field_of_view, 2 * math.pi))
 
 
 def prior_request(time_ns: int, tracks: TrackHistories, dt: float, samples: int) -> Predict.Request:
@@ -137,7 +147,9 @@ class DynamicSlamNode(Node):
         self.initial_pose = tuple(float(v) for v in p['initial_pose'])
         self.core = DynamicSlam(backend_config(p), self.initial_pose)
         self.association = Association(check_choice('dynamic_slam', 'association', p['association']))
-        self.tracker = SweepTracker() if self.association is Association.NONE else None  # resets with the core
+        self.tracker = None  # resets with the core
+        if self.association is Association.NONE:
+            self.tracker = SweepTracker(association_config(p['sensor_range'], p['sensor_field_of_view']))
         self.last_good_pose = self.initial_pose  # of the last published estimate
         self.pairing = StepPairing(
             PairingConfig(

@@ -132,6 +132,9 @@ class DynamicSlam:
         self.frozen_through = -1
         self.robot_last = False  # the elimination order until the next rebuild (see _groups)
         self.forgotten: set[int] = set()  # pedestrians to take out of the graph at the next update
+        self.forgotten_landmarks: set[int] = set()  # landmarks to take out of the window at the next update
+        self.retired_landmarks: set[int] = set()  # taken out, still in the marginal: eliminated at the next rebuild
+        self.anchor_slots: set[int] = set()  # the smoother's slots of the marginal's factors
 
     def reset(self, initial_pose: tuple[float, float, float] | None = None) -> None:
         """Forget everything (for example when time jumps backwards); start again at ``initial_pose``."""
@@ -273,6 +276,7 @@ class DynamicSlam:
         removed.push_back(self.anchor)
         factors = self._split_factors(first, removed)
         old = [key for step in sorted(s for s in self.keys_at if s < first) for key in self.keys_at[step]]
+        old += [landmark_key(landmark) for landmark in sorted(self.retired_landmarks)]  # off the map: out with them
         ordering = gtsam.Ordering()
         for key in sorted(old, key=is_robot):  # stable: pedestrians step by step, then the robot poses
             ordering.push_back(key)
@@ -304,7 +308,8 @@ class DynamicSlam:
         groups, last_group = self._groups(sorted(kept))
         self._order_landmarks_last(groups, gtsam.KeyList(), last_group, self.builder.landmarks)
         params.constrainedKeys = groups
-        self.smoother.update(graph, values, params)
+        result = self.smoother.update(graph, values, params)
+        self.anchor_slots = set(list(result.getNewFactorsIndices())[: anchor.size()])  # pushed first
 
     def _order_landmarks_last(
         self, groups: gtsam.KeyGroupMap, reeliminate: gtsam.KeyList, group: int, new: list[int] | set[int]
@@ -335,26 +340,58 @@ class DynamicSlam:
         self.builder.tracks = {p: t for p, t in self.builder.tracks.items() if p not in forgotten}
         self.forgotten |= forgotten
 
+    def forget_landmarks(self, landmarks: Iterable[int]) -> None:
+        """Take ``landmarks`` off the map at the next update: every factor of the window on them goes.
+
+        For the landmarks the association ended (``AssociationConfig.sensor_range``: in view, not seen): a phantom
+        post, a pedestrian that stood still long enough to be promoted, then walked off. Its detections told the
+        robot poses something false, so they go too. What the marginal of the steps before the window holds on
+        it stays (it cannot be split off a joint factor): the landmark leaves the published map now and the graph
+        at the next rebuild, which marginalises it out with the old steps. Unknown ids are ignored.
+        """
+        forgotten = set(landmarks) & self.builder.landmarks
+        self.builder.landmarks -= forgotten
+        self.forgotten_landmarks |= forgotten
+
     def _take_out_forgotten(self) -> list[int]:
-        """Slots of the smoother's factors on the forgotten pedestrians' variables (the update removes them, and
-        iSAM2 drops the variables left without a factor); the variables leave the window's books here."""
-        if not self.forgotten:
+        """Slots of the smoother's factors on the forgotten pedestrians' variables and, but for the marginal's, on
+        the forgotten landmarks (the update removes them, and iSAM2 drops the variables left without a factor);
+        the variables leave the window's books here."""
+        if not (self.forgotten or self.forgotten_landmarks):
             return []
+        landmark_keys = {landmark_key(landmark) for landmark in self.forgotten_landmarks}
 
         def forgotten(key: int) -> bool:
-            return not (is_robot(key) or is_landmark_key(key)) and pedestrian_of(key) in self.forgotten
+            if is_landmark_key(key):
+                return key in landmark_keys
+            return not is_robot(key) and pedestrian_of(key) in self.forgotten
 
         def touches(factor: gtsam.NonlinearFactor | None) -> bool:
             return factor is not None and any(forgotten(key) for key in factor.keys())  # noqa: SIM118 (not a dict)
 
+        def pedestrian_factor(factor: gtsam.NonlinearFactor | None) -> bool:
+            keys = [] if factor is None else list(factor.keys())
+            return any(not (is_robot(key) or is_landmark_key(key)) and pedestrian_of(key) in self.forgotten
+                       for key in keys)
+
         installed = self.smoother.getFactorsUnsafe()
-        slots = [slot for slot in range(installed.size()) if touches(installed.at(slot))]
+        slots = [
+            slot for slot in range(installed.size())
+            if touches(installed.at(slot)) and (slot not in self.anchor_slots or pedestrian_factor(installed.at(slot)))
+        ]
+        self.retired_landmarks |= {
+            landmark for landmark in self.forgotten_landmarks
+            if any(landmark_key(landmark) in set(installed.at(slot).keys()) for slot in self.anchor_slots
+                   if installed.at(slot) is not None)
+        }
+        self.forgotten_landmarks = set()
+        self.anchor = _without(self.anchor, pedestrian_factor)  # a forgotten pedestrian's leaf
+        self.anchor_slots -= set(slots)  # a freed slot may hold a new factor
         self.keys_at = {step: [key for key in keys if not forgotten(key)] for step, keys in self.keys_at.items()}
         self.pedestrians_at = {
             step: [p for p in ids if p not in self.forgotten] for step, ids in self.pedestrians_at.items()
         }
         self.factors_at = {step: _without(graph, touches) for step, graph in self.factors_at.items()}
-        self.anchor = _without(self.anchor, touches)
         frozen = gtsam.KeyList()
         for key in self.frozen:
             if not forgotten(key):

@@ -13,7 +13,8 @@ The evaluation (``dynoslam evaluate --association none``), the closed loop (``dy
    graph makes them static Point2s);
 3. the earlier detections of a newly static track go to the SLAM (``add_landmark_history``) before the update,
    so the landmark is anchored where it was first seen, and the track's pedestrian variables leave the graph
-   (``forget_pedestrians``), so those detections are not counted twice.
+   (``forget_pedestrians``), so those detections are not counted twice; a landmark the association ends (in
+   view, not seen: ``AssociationConfig.sensor_range``) leaves the map (``forget_landmarks``).
 
 The associator's sweep index is the SLAM's step: both start at the first update and advance once per update.
 When the SLAM starts over (``reset`` after a time jump or a failure: no step yet), the association starts over
@@ -85,6 +86,7 @@ class SweepTracker:
         association = self.associator.associate(detections, pose, covariance, dt)
         self._count_ids(association)
         slam.forget_pedestrians(association.promoted)
+        slam.forget_landmarks(i for i in association.deaths if i >= self.config.landmark_id_base)
         slam.add_landmark_history(association.landmark_history)
         estimate = slam.update(replace(step_input, detections=association.detections), velocity_priors)
         estimate.problems[:0] = problems

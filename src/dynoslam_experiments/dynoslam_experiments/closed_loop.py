@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dynoslam_backend.association import AssociationConfig
 from dynoslam_backend.forecast import cvm_forecast
 from dynoslam_backend.graph import BackendConfig
 from dynoslam_backend.inputs import OdometryInput, StepInput
@@ -283,7 +284,8 @@ def run_episode(
     sim = Simulation(scenario, SimulationConfig(max_duration=config.max_duration, sensors=sensors))
     planner = MpcPlanner(config.planner)
     slam = DynamicSlam(config.backend, scenario.robot_start) if config.perception == 'slam' else None
-    tracker = SweepTracker() if config.association is Association.NONE else None
+    view = AssociationConfig(sensor_range=sensors.max_range, sensor_field_of_view=sensors.field_of_view)
+    tracker = SweepTracker(view) if config.association is Association.NONE else None
     dt = sim.tick_period_ns * 1e-9
     observation, odometry = sim.observe(), None
     command = (0.0, 0.0)

@@ -27,6 +27,7 @@ import gtsam
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from dynoslam_backend.association import AssociationConfig
 from dynoslam_backend.forecast import cvm_forecast
 from dynoslam_backend.graph import BackendConfig, VelocityPrior
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput, StepInput
@@ -502,7 +503,9 @@ def evaluate_online(
     robot_nees, pedestrian_nees, latencies, forecast_latencies = [], [], [], []
     predicted, covariances, truths = [], [], []
     priors: dict[int, VelocityPrior] = {}
-    tracker = SweepTracker() if config.sensors.association is Association.NONE else None
+    sensors = config.sensors
+    view = AssociationConfig(sensor_range=sensors.max_range, sensor_field_of_view=sensors.field_of_view)
+    tracker = SweepTracker(view) if sensors.association is Association.NONE else None
     mot, smoothed_mot, links = ClearMot(), ClearMot(), AssociationLinks()
     walkers: set[int] = set()  # tracks known to move, also after their death (a moving track is never a landmark)
     for step, (step_input, truth) in enumerate(zip(recording.inputs, recording.truth, strict=True)):

@@ -166,10 +166,12 @@ def _graph_specs(
     args: argparse.Namespace, overrides: dict[str, dict[str, object]], sim: dict[str, object], recorders: int
 ) -> list[Any]:
     """Backend, predictor and planner of ``launch`` (``overrides`` of theirs are consumed)."""
+    from dynoslam_common.parameters import load_defaults
     from dynoslam_sim.scenario import generate_scenario
     from dynoslam_tools.launcher import ProcessSpec, node_command
 
     count = int(sim.get('num_pedestrians', -1))
+    sensor = load_defaults('dynoslam_sim', 'hsfm_sim') | sim  # the simulator's parameters as it runs with them
     scenario = generate_scenario(int(sim['seed']), num_pedestrians=count if count >= 0 else None)
     slam_parameters: dict[str, object] = {
         'initial_pose': [float(v) for v in scenario.robot_start],  # the map frame is the simulator's
@@ -177,6 +179,8 @@ def _graph_specs(
         'publish_timeout': args.ready_timeout,  # the subscribers are there before the clock starts, never sooner
         'publish_predictions': args.no_predictor,  # else motion_predictor publishes the forecasts
         'association': args.association,  # the sensor's ids, or the backend's own association
+        # the sensor's view: without ids, a landmark in it and not seen leaves the map (a phantom post)
+        'sensor_range': float(sensor['max_range']), 'sensor_field_of_view': float(sensor['field_of_view']),
         **overrides.pop('dynamic_slam', {}),
     }
     specs = [

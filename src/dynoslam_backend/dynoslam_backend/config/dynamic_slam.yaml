@@ -9,6 +9,8 @@ dynamic_slam:
     max_missed_steps: 5              # track a pedestrian through this many missed detections
     landmark_ids: [500000, 1000000]  # [low, high): detection ids of static landmarks (the sim's posts); [0, 0]: none
     association: ids                 # ids: the detections' own | none: ids ignored, each sweep associated here (tracks from 100000, posts from 500000)
+    sensor_range: 0.0                # [m] association none: the sensor's range (the launcher sets the sim's): a landmark in view and undetected 10 sweeps in a row leaves the map; 0: unknown, every landmark kept
+    sensor_field_of_view: 6.283185307179586  # [rad] association none: the sensor's full width, centred on the heading
     initial_pose: [0.0, 0.0, 0.0]    # [m, m, rad] robot pose of the first step in map (the launcher sets the sim's)
     initial_pose_std: [0.001, 0.001, 0.001]  # x, y [m], theta [rad]
     fallback_odom_speed_std: 0.05    # [m/s] sigma of v when the odometry's twist covariance[0] is 0
