@@ -274,3 +274,16 @@ def test_train_command_fine_tunes_on_estimated_histories(directory: Path, tmp_pa
     assert json.loads((tmp_path / 'tuned' / 'gat.json').read_text())['data'] == tuned['data']
     cached = list((directory / 'estimated_histories').glob('*.npz'))
     assert cached and all(len(HistoryWindows.load(path)) > 0 for path in cached)
+
+
+def test_evaluate_on_the_train_split_takes_its_episodes_from_the_seed_on(directory: Path) -> None:
+    """``dynoslam evaluate --data DIR --split train --seed S``: tuning on episodes no reported figure comes from."""
+    from dynoslam_experiments.runs import BackendExperiment, run_backend
+
+    experiment = BackendExperiment(prior='cvm', data=directory, split='train', seed=11, episodes=1, protocol='online',
+                                   relinearize_steps=3)
+    results, run = run_backend(experiment)
+    assert run.seeds == (11, 11) and [r.seed for r in results] == [11] and run.episodes_from.endswith('(train split)')
+    assert run.summary.backend.relinearize_steps == 3
+    with pytest.raises(ValueError, match='no train episode from seed 22 on'):
+        run_backend(BackendExperiment(prior='cvm', data=directory, split='train', seed=22, episodes=1))

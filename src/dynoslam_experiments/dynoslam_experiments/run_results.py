@@ -18,7 +18,7 @@ class BackendRun:
     """A ``BackendExperiment`` run: what ran, on which episodes and machine, and the summary of its episodes."""
 
     experiment: BackendExperiment
-    episodes_from: str  # a dataset's test split, or simulated
+    episodes_from: str  # a dataset's split, or simulated
     seeds: tuple[int, int]  # first and last
     summary: BackendSummary
     machine: Machine
