@@ -79,7 +79,9 @@ class AssociationConfig:
     detected for ``landmark_misses`` sweeps in a row is removed (the ``deaths`` of that sweep). None: unknown,
     every landmark is kept. Why: a pedestrian standing still for the static test's second is promoted like a
     post and, once it walks off, stays on the map as a phantom post a planner keeps clear of (measured, closed
-    loop without ids, seeds 6059 and 6063: a phantom 3.8 m from every post each, the robot timed out)."""
+    loop without ids, seeds 6059 and 6063: a phantom 3.8 m from every post each, the robot timed out). The
+    simulated sensor has no occlusion; behind a crowd for 10 sweeps a real post would go too, and come back as a
+    new landmark after its next 10 detections."""
     sensor_field_of_view: float = 2.0 * math.pi  # [rad] full width, centred on the robot's heading
     landmark_misses: int = 10  # in view, undetected: a real post at the degraded sensor's 30 % misses: 0.3^10
     view_margin: float = 0.5  # [m] inside the range (and 0.1 rad inside the field of view) to count as in view
