@@ -84,7 +84,8 @@ class AssociationConfig:
     new landmark after its next 10 detections."""
     sensor_field_of_view: float = 2.0 * math.pi  # [rad] full width, centred on the robot's heading
     landmark_misses: int = 10  # in view, undetected: a real post at the degraded sensor's 30 % misses: 0.3^10
-    view_margin: float = 0.5  # [m] inside the range (and 0.1 rad inside the field of view) to count as in view
+    view_margin: float = 0.5  # [m] inside the range to count as in view
+    view_margin_angle: float = 0.1  # [rad] inside the field of view's edges to count as in view
 
 
 class TrackKind(enum.Enum):
@@ -315,7 +316,8 @@ class Associator:
             return False
         offset = point - pose[:2]
         bearing = math.remainder(math.atan2(offset[1], offset[0]) - pose[2], 2.0 * math.pi)
-        inside = abs(bearing) <= 0.5 * c.sensor_field_of_view - 0.1 or c.sensor_field_of_view >= 2.0 * math.pi
+        inside = abs(bearing) <= 0.5 * c.sensor_field_of_view - c.view_margin_angle
+        inside |= c.sensor_field_of_view >= 2.0 * math.pi
         return bool(np.hypot(*offset) <= c.sensor_range - c.view_margin and inside)
 
     def _birth(self, point: np.ndarray, noise: np.ndarray) -> AssociatedTrack:

@@ -221,9 +221,10 @@ class GraphBuilder:
 
     def _add_detections(self, new: NewVariables, step: int, pose: gtsam.Pose2, detections: DetectionsInput) -> set[int]:
         detections, static = landmarks.split_detections(detections, self.config.landmark_ids)
-        history = [row[0] for landmark in set(static.ids.tolist()) - self.landmarks
-                   for row in self.landmark_history.get(landmark, [])]
-        new.earliest_step = min(history, default=None)
+        if self.landmark_history:  # only at a promotion (add_landmark_detections takes it out)
+            history = [row[0] for landmark in set(static.ids.tolist()) - self.landmarks
+                       for row in self.landmark_history.get(landmark, [])]
+            new.earliest_step = min(history, default=None)
         new.landmarks += landmarks.add_landmark_detections(
             new.factors, new.values, self.landmarks, step, pose, static, self.config.huber_k, self.landmark_history
         )

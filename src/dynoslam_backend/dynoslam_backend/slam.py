@@ -335,8 +335,10 @@ class DynamicSlam:
         and only its leaf, which tells the centre nothing, goes. The track does not coast on either
         (``GraphBuilder.tracks``); ids without a variable are ignored.
         """
-        known = {p for ids in self.pedestrians_at.values() for p in ids}
-        forgotten = set(pedestrians) & known
+        forgotten = set(pedestrians)
+        if not forgotten:  # the sweeps without a promotion: most of them
+            return
+        forgotten &= {p for ids in self.pedestrians_at.values() for p in ids}
         self.builder.tracks = {p: t for p, t in self.builder.tracks.items() if p not in forgotten}
         self.forgotten |= forgotten
 
@@ -361,31 +363,32 @@ class DynamicSlam:
             return []
         landmark_keys = {landmark_key(landmark) for landmark in self.forgotten_landmarks}
 
+        def pedestrian(key: int) -> bool:
+            return not (is_robot(key) or is_landmark_key(key)) and pedestrian_of(key) in self.forgotten
+
         def forgotten(key: int) -> bool:
-            if is_landmark_key(key):
-                return key in landmark_keys
-            return not is_robot(key) and pedestrian_of(key) in self.forgotten
+            return key in landmark_keys or pedestrian(key)
 
-        def touches(factor: gtsam.NonlinearFactor | None) -> bool:
-            return factor is not None and any(forgotten(key) for key in factor.keys())  # noqa: SIM118 (not a dict)
-
-        def pedestrian_factor(factor: gtsam.NonlinearFactor | None) -> bool:
-            keys = [] if factor is None else list(factor.keys())
-            return any(not (is_robot(key) or is_landmark_key(key)) and pedestrian_of(key) in self.forgotten
-                       for key in keys)
+        def touches(factor: gtsam.NonlinearFactor, on: Callable[[int], bool] = forgotten) -> bool:
+            return any(on(key) for key in factor.keys())  # noqa: SIM118 (not a dict)
 
         installed = self.smoother.getFactorsUnsafe()
-        slots = [
-            slot for slot in range(installed.size())
-            if touches(installed.at(slot)) and (slot not in self.anchor_slots or pedestrian_factor(installed.at(slot)))
-        ]
+        slots, anchor_keys = [], set()
+        for slot in range(installed.size()):
+            factor = installed.at(slot)
+            if factor is None:
+                continue
+            if slot in self.anchor_slots:  # only a forgotten pedestrian's leaf goes; a landmark stays in it
+                anchor_keys.update(factor.keys())
+                if touches(factor, pedestrian):
+                    slots.append(slot)
+            elif touches(factor):
+                slots.append(slot)
         self.retired_landmarks |= {
-            landmark for landmark in self.forgotten_landmarks
-            if any(landmark_key(landmark) in set(installed.at(slot).keys()) for slot in self.anchor_slots
-                   if installed.at(slot) is not None)
+            landmark for landmark in self.forgotten_landmarks if landmark_key(landmark) in anchor_keys
         }
         self.forgotten_landmarks = set()
-        self.anchor = _without(self.anchor, pedestrian_factor)  # a forgotten pedestrian's leaf
+        self.anchor = _without(self.anchor, lambda factor: touches(factor, pedestrian))
         self.anchor_slots -= set(slots)  # a freed slot may hold a new factor
         self.keys_at = {step: [key for key in keys if not forgotten(key)] for step, keys in self.keys_at.items()}
         self.pedestrians_at = {
@@ -518,7 +521,7 @@ class DynamicSlam:
 
 
 def _without(
-    graph: gtsam.NonlinearFactorGraph, drop: Callable[[gtsam.NonlinearFactor | None], bool]
+    graph: gtsam.NonlinearFactorGraph, drop: Callable[[gtsam.NonlinearFactor], bool]
 ) -> gtsam.NonlinearFactorGraph:
     """The factors of ``graph`` that ``drop`` does not take (and no empty slots)."""
     kept = gtsam.NonlinearFactorGraph()

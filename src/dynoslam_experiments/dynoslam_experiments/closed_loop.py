@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dynoslam_backend.association import AssociationConfig
 from dynoslam_backend.forecast import cvm_forecast
 from dynoslam_backend.graph import BackendConfig
 from dynoslam_backend.inputs import OdometryInput, StepInput
@@ -41,7 +40,7 @@ from dynoslam_common.forecasts import PedestrianForecast, static_obstacle
 from dynoslam_common.metrics import MeanInterval, Percentiles, mean_interval, rate_interval
 from dynoslam_common.padding import padded
 from dynoslam_common.records import NOT_STORED
-from dynoslam_experiments.slam_evaluation import detections_input
+from dynoslam_experiments.slam_evaluation import association_view, detections_input
 from dynoslam_planner.forecast_age import shifted
 from dynoslam_planner.latency import SentCommand, pose_at
 from dynoslam_planner.mpc import MpcPlanner, PlannerConfig, PlanStatus
@@ -284,8 +283,7 @@ def run_episode(
     sim = Simulation(scenario, SimulationConfig(max_duration=config.max_duration, sensors=sensors))
     planner = MpcPlanner(config.planner)
     slam = DynamicSlam(config.backend, scenario.robot_start) if config.perception == 'slam' else None
-    view = AssociationConfig(sensor_range=sensors.max_range, sensor_field_of_view=sensors.field_of_view)
-    tracker = SweepTracker(view) if config.association is Association.NONE else None
+    tracker = SweepTracker(association_view(sensors)) if config.association is Association.NONE else None
     dt = sim.tick_period_ns * 1e-9
     observation, odometry = sim.observe(), None
     command = (0.0, 0.0)

@@ -355,6 +355,11 @@ class BackendSummary:
     window_solve_ms: Percentiles | None = None
 
 
+def association_view(sensors: SensorConfig) -> AssociationConfig:
+    """The backend's association (sensor without ids) knowing the sensor's range and field of view."""
+    return AssociationConfig(sensor_range=sensors.max_range, sensor_field_of_view=sensors.field_of_view)
+
+
 def detections_input(detections: Detections) -> DetectionsInput:
     """Simulator detections as backend input."""
     count = len(detections.ids)
@@ -503,9 +508,7 @@ def evaluate_online(
     robot_nees, pedestrian_nees, latencies, forecast_latencies = [], [], [], []
     predicted, covariances, truths = [], [], []
     priors: dict[int, VelocityPrior] = {}
-    sensors = config.sensors
-    view = AssociationConfig(sensor_range=sensors.max_range, sensor_field_of_view=sensors.field_of_view)
-    tracker = SweepTracker(view) if sensors.association is Association.NONE else None
+    tracker = SweepTracker(association_view(config.sensors)) if config.sensors.association is Association.NONE else None
     mot, smoothed_mot, links = ClearMot(), ClearMot(), AssociationLinks()
     walkers: set[int] = set()  # tracks known to move, also after their death (a moving track is never a landmark)
     for step, (step_input, truth) in enumerate(zip(recording.inputs, recording.truth, strict=True)):

@@ -259,7 +259,8 @@ class Trainer:
         metrics = evaluate(self.net, self.val, self.val_rows, self.config.metric_times)
         if self.config.selection is Selection.ADE:
             return metrics['ade']
-        return metrics[f'rmse_{self.val.horizon * self.val.dt:.1f}s']
+        horizon = list(metric_steps(self.config.metric_times, self.val.dt, self.val.horizon))[-1]  # the last
+        return metrics[f'rmse_{horizon}']
 
     def fit_mean(self) -> dict[str, float | int | str]:
         """Optimise the velocity head and encoders with early stopping; restore the best validation state.
