@@ -103,8 +103,14 @@ def line_index(launch: CliProcess, text: str) -> int:
 def test_the_clock_starts_only_after_a_slow_predictor_is_ready(ros_env, tmp_path) -> None:
     delay_s = 6.0  # far beyond the ~2 s the simulator, backend and recorder need to be subscribed
     started_s = time.time()
+    # max_forecast_lag 0: every estimate is forecast however late its callback runs, so a missing prediction
+    # can only mean an estimate published before the predictor subscribed. With the default 0.15 s, a first
+    # callback slowed by the other test worker on a fresh install skipped t = 0.0 and 0.1 as stale (by design).
     launch = CliProcess(
-        in_tmp(tmp_path, '--rate', '1', '--record', '-p', 'hsfm_sim.max_duration:=1.5'),
+        in_tmp(
+            tmp_path, '--rate', '1', '--record', '-p', 'hsfm_sim.max_duration:=1.5',
+            '-p', 'motion_predictor.max_forecast_lag:=0.0',
+        ),
         slow_imports(ros_env, motion_predictor=delay_s),
     )
     assert launch.finish(timeout_s=120) == 0, launch.output()
@@ -115,7 +121,8 @@ def test_the_clock_starts_only_after_a_slow_predictor_is_ready(ros_env, tmp_path
     recorded = bag_messages(bag)
     stamps = lambda topic: [from_stamp(m.header.stamp) for m in recorded[topic]]  # noqa: E731
     assert stamps('/detections') == [round(k * 1e8) for k in range(16)]  # t = 0.0 ... 1.5
-    assert stamps('/predictions') == stamps('/detections')  # forecasts from the first step, none skipped
+    assert stamps('/predictions') == stamps('/detections')  # forecasts from the first step, none lost
+    assert 'skipping the forecast' not in launch.output()
 
 
 def test_a_node_that_never_gets_ready_fails_the_launch_within_the_timeout(ros_env, tmp_path) -> None:
