@@ -198,3 +198,63 @@ def test_success_gap_pairs_the_seeds_and_its_verdict_follows_the_numbers() -> No
     assert success_gap(one_worse, reference, within=0.05).verdict is GapVerdict.ESTABLISHED
     with pytest.raises(ValueError, match='no seed in common'):
         success_gap({1: True}, {2: True})
+
+
+def _written_run(tmp_path: Path, name: str, base, failed: set[int], **experiment) -> Path:
+    """A ``closed-loop --write`` JSON of seeds 6000-6009 in which ``failed`` time out."""
+    import json
+
+    from dynoslam_common.records import to_json
+    from dynoslam_experiments.run_results import ClosedLoopRun
+    from dynoslam_experiments.runs import Machine
+
+    seeds = range(HELD_OUT_FIRST_SEED, HELD_OUT_FIRST_SEED + 10)
+    episodes = [
+        replace(base, seed=s, success=False, status=Status.TIMEOUT, time_to_goal=float('nan'))
+        if s in failed else replace(base, seed=s)
+        for s in seeds
+    ]
+    run = ClosedLoopRun(
+        ClosedLoopExperiment(episodes=10, **experiment), 0.39, (seeds[0], seeds[-1]), summarize(episodes),
+        Machine.here(),
+    )
+    path = tmp_path / f'{name}.json'
+    path.write_text(json.dumps(to_json(run), default=str))
+    return path
+
+
+def test_closed_loop_gap_pairs_two_written_runs_and_refuses_other_episodes(tmp_path, capsys) -> None:
+    import json
+
+    from dynoslam_tools.cli import main
+    from dynoslam_tools.commands.closed_loop_gap import load_run
+
+    written = tmp_path / 'one.md'  # closed-loop --write writes the run's JSON beside its page
+    assert main(['closed-loop', '--seed', str(SEED), '--episodes', '1', '--perception', 'ground_truth',
+                 '--write', str(written)]) == 0
+    one = load_run(written.with_suffix('.json'))
+    assert one.seeds == (SEED, SEED) and one.summary.success.mean == 1.0 and one.experiment.perception == 'ground_truth'
+    capsys.readouterr()
+    base = run_episode(SEED, ClosedLoopConfig(perception='ground_truth', predictor='cvm'))
+    reference = _written_run(tmp_path, 'truth', base, {6003}, perception='ground_truth')
+    slam = _written_run(tmp_path, 'slam', base, {6003, 6005, 6007}, perception='slam', association='none')
+    page = tmp_path / 'gap.md'
+    assert main(['closed-loop-gap', str(slam), '--reference', str(reference), '--write', str(page), '--json']) == 0
+    result = json.loads(capsys.readouterr().out.splitlines()[-1])
+    assert result['seeds in common'] == 10 and result['difference, paired per seed [points]'] == '-20.0'
+    assert result['only the reference succeeded'] == [6005, 6007] and result['only the run succeeded'] == []
+    assert result['verdict'] == 'not met' and '(slam without ids, cvm forecasts)' in result['run']
+    text = page.read_text()
+    assert '| verdict | not met |' in text and 'dynoslam closed-loop-gap' in text
+    assert main(['closed-loop-gap', str(reference), '--reference', str(reference), '--json']) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])['verdict'] == 'met, established'  # [0, 0]
+
+    other = _written_run(tmp_path, 'circle', base, set(), perception='slam', scenario=ScenarioFamily.CIRCLE)
+    assert main(['closed-loop-gap', str(other), '--reference', str(reference)]) == 2
+    assert 'the runs are not of the same episodes: scenario: circle vs random' in (
+        capsys.readouterr().err)
+    assert main(['closed-loop-gap', str(tmp_path / 'absent.json'), '--reference', str(reference)]) == 2
+    assert 'absent.json: no such file (closed-loop --write FILE.md writes FILE.json beside)' in capsys.readouterr().err
+    page.write_text('not json')
+    assert main(['closed-loop-gap', str(page), '--reference', str(reference)]) == 2
+    assert 'gap.md: not a closed-loop run (JSONDecodeError' in capsys.readouterr().err

@@ -54,6 +54,7 @@ PACKAGE_COMMANDS: dict[str, str] = {
     'calibrate': 'calibrate',
     'soak': 'soak',
     'compare': 'compare',
+    'closed-loop-gap': 'closed_loop_gap',
 }
 PACKAGE_COMMAND_HELP = {
     'generate': 'generate the simulated pedestrian dataset (Parquet)',
@@ -67,6 +68,8 @@ PACKAGE_COMMAND_HELP = {
     'calibrate': "fit the stochastic predictor's covariance calibration (model card) and score it on held-out data",
     'soak': 'the node graph at real time for --minutes: episodes, bad input, a predictor and a recorder killed',
     'compare': 'sampling predictors side by side on the test split: ADE/FDE, best of N, coverage, NLL, energy score',
+    'closed-loop-gap': 'success of a closed-loop run against a reference on the same seeds, paired per seed, with the '
+    'verdict',
 }
 
 
@@ -406,6 +409,8 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
         perception = args.perception + (' (sensor without ids)' if args.association == 'none' else '')
         _write_report(args.write, f'Closed loop: {perception} perception, {forecasts}, {crowd}, '
                       f'{args.episodes} episodes from seed {args.seed}', settings, table)
+        # beside the page, the whole run: `dynoslam closed-loop-gap RUN.json --reference OTHER.json` pairs two
+        args.write.with_suffix('.json').write_text(json.dumps(to_json(run), indent=1, default=str) + '\n')
     if args.json:
         _emit(to_json(run), True)
     return 0
@@ -426,11 +431,14 @@ def cmd_bench_planner(args: argparse.Namespace) -> int:
     return 0
 
 
+_INVOCATION: list[str] = []  # the arguments main() runs (a caller's, else sys.argv's): the command a page names
+
+
 def _write_report(path: Path, title: str, report: dict[str, Any], table: str = '') -> None:
     """A Markdown page of one result (settings as key/value rows, then ``table``), with its command."""
     path.parent.mkdir(parents=True, exist_ok=True)
     rows = '\n'.join(f'| {key} | {value} |' for key, value in report.items())
-    command = ' '.join(['dynoslam', *sys.argv[1:]])
+    command = ' '.join(['dynoslam', *(_INVOCATION or sys.argv[1:])])
     path.write_text(
         f'# {title}\n\nWritten by `{command}` on {time.strftime("%Y-%m-%d %H:%M")}; do not edit by hand.\n\n'
         f'| key | value |\n|---|---|\n{rows}\n' + (f'\n{table}\n' if table else '')
@@ -652,6 +660,7 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     debug = '--debug' in argv
     argv = [a for a in argv if a != '--debug']
+    _INVOCATION[:] = argv
     positional = [a for a in argv if not a.startswith('-')]
     args = build_parser(' '.join(positional[:2]) if positional[:1] == ['bench'] else next(iter(positional), None)
                         ).parse_args(argv)
