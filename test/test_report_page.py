@@ -256,6 +256,18 @@ def test_page_renders_every_section_and_labels_the_re_run(tmp_path: Path) -> Non
     nees = ('| CVM | full | 9.00 (3000 values) | [2.900, 3.100] | overconfident, 3.0 × dof | 2.00 (2000 values) | '
             '[1.900, 2.100] | consistent |')
     assert '## 3a. Filter consistency (NEES' in page and nees in page
+    assert 'Machine speed at the start' not in page  # cost runs from before the probe: no line
+
+
+def test_the_cost_section_names_the_machine_speed_it_was_measured_at() -> None:
+    from dynoslam_experiments.speed_probe import MachineSpeed
+
+    timed = replace(results(True), cost=replace(cost(8.0), speed=MachineSpeed(12.34, 21.5, 9)))
+    page = render(timed, [], [], '2026-01-01 00:00 UTC')
+    assert ('Machine speed at the start: a fixed Python loop 12.3 ms, float32 matrix products 21.5 GFLOP/s (one '
+            'thread; medians of 9)') in page
+    section = page[page.index('## 6. Cost'):]
+    assert section.index('Machine speed at the start') < section.index('| what |')
 
 
 def test_results_json_round_trip(tmp_path: Path) -> None:
@@ -343,3 +355,25 @@ def test_tracking_section_renders_from_evaluate_json(tmp_path: Path) -> None:
     assert '## 2b. Tracking without ids' in page
     rows = goal_rows(replace(results(True), tracking=runs))
     assert ['MOTA without ids, full sensing, online ≥ 0.95', '0.880 [0.870, 0.890]', '**no**'] in rows
+
+
+def test_a_cost_run_with_its_machine_speed_round_trips_and_an_older_one_loads_without(tmp_path: Path) -> None:
+    from dynoslam_experiments.speed_probe import MachineSpeed
+
+    timed = replace(results(False), cost=replace(cost(12.0), speed=MachineSpeed(12.0, 20.0, 9)))
+    save_results(tmp_path / 'results.json', timed)
+    assert load_results(tmp_path / 'results.json') == timed
+    stored = json.loads((tmp_path / 'results.json').read_text())
+    del stored['cost']['speed']  # results.json written before the probe
+    (tmp_path / 'results.json').write_text(json.dumps(stored))
+    assert load_results(tmp_path / 'results.json').cost.speed is None
+
+
+def test_the_speed_probe_times_both_workloads() -> None:
+    from dynoslam_experiments.speed_probe import measure
+
+    speed = measure(repeats=2)
+    assert speed.repeats == 2 and 0.0 < speed.python_ms < 1e4 and 0.1 < speed.gemm_gflops < 1e4
+    assert f'{speed.python_ms:.1f} ms' in speed.describe() and 'GFLOP/s' in speed.describe()
+    with pytest.raises(ValueError, match='repeats must be >= 1'):
+        measure(repeats=0)

@@ -411,6 +411,14 @@ def _reference(cost: ReferenceCost | None) -> str:
     return '–' if cost is None else f'{cost.ms:.1f} ({cost.what})'
 
 
+def _speed_line(cost: CostResults) -> list[str]:
+    """The machine's speed at the start of the cost runs, when they measured it (``speed_probe``)."""
+    if cost.speed is None:
+        return []
+    return ['', f'Machine speed at the start: {cost.speed.describe()}; the host is shared and its speed varies '
+            '(dynoslam_experiments.speed_probe): compare latencies measured at similar speeds.']
+
+
 def _cost_table(cost: CostResults, table1: dict[Method, MethodRun] | None) -> str:
     header = ['what', *(f'{n} pedestrians: median / p95 [ms]' for n in COST_CROWDS), 'reference [ms]']
     parts: tuple[tuple[str, Callable[[CrowdCost], Percentiles], ReferenceCost | None], ...] = (
@@ -904,7 +912,8 @@ def render(results: ReportResults, figures: Sequence[FigureFile], cards: Sequenc
         load = results.cost.load_average_1min_before
         parts += ['## 6. Cost (one core per process)', '',
                   f'Load average over the minute before: {load:.2f} (on 2 cores; more than 1 means another process '
-                  'was competing for them).', '', _cost_table(results.cost, results.table1), '']
+                  'was competing for them).', *_speed_line(results.cost), '', _cost_table(results.cost, results.table1),
+                  '']
     if figures:
         parts += ['## Figures', '']
         parts += [f'![{f.caption}](figures/{f.name})\n\n*{f.caption}*\n' for f in figures]

@@ -36,6 +36,8 @@ from dynoslam_experiments.runs import (
     run_closed_loop,
 )
 from dynoslam_experiments.slam_evaluation import HORIZONS, BackendSummary, EpisodeMetrics, Horizon
+from dynoslam_experiments.speed_probe import MachineSpeed
+from dynoslam_experiments.speed_probe import measure as measure_speed
 from dynoslam_predictor.ethucy import EthUcyResult
 from dynoslam_sim.scenario import Reaction, ScenarioFamily
 
@@ -185,6 +187,7 @@ class CostResults:
     load_average_1min_before: float  # other processes skew the tails
     crowds: dict[int, CrowdCost]  # pedestrians -> latencies
     generation_ms_per_frame: float  # data generation (1-15 pedestrians)
+    speed: MachineSpeed | None = None  # the machine's speed at the start (None: a run before the probe)
 
 
 @dataclass(frozen=True)
@@ -360,7 +363,7 @@ def cost_runs() -> CostResults:
 
     torch.set_num_threads(1)
     stochastic = load_predictor('gat_stochastic')
-    load = os.getloadavg()[0]
+    load, speed = os.getloadavg()[0], measure_speed()
     crowds = {}
     for count in COST_CROWDS:
         backend = backend_bench(count, 200, 0, BackendConfig(motion_prior=MotionPrior.CVM))
@@ -380,7 +383,7 @@ def cost_runs() -> CostResults:
     for seed in range(3):
         agents, _ = generate_episode(seed)
         frames += int(agents['step'].to_numpy().max()) + 1
-    return CostResults(load, crowds, 1e3 * (time.perf_counter() - start) / frames)
+    return CostResults(load, crowds, 1e3 * (time.perf_counter() - start) / frames, speed)
 
 
 # -- figures ------------------------------------------------------------------------------------------------

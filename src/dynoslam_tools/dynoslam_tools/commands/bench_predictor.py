@@ -23,6 +23,7 @@ from dynoslam_experiments.bench_predictor import (
     latency,
     synthetic_history,
 )
+from dynoslam_experiments.speed_probe import measure
 from dynoslam_predictor.models import load_predictor
 from dynoslam_predictor.service import limit_blas_threads
 from dynoslam_tools.arguments import positive_int
@@ -61,6 +62,7 @@ def run(args: argparse.Namespace) -> dict:
     previous = torch.get_num_threads()
     results: dict = {'pedestrians': args.pedestrians, 'samples': args.samples, 'steps': args.steps}
     results['load_average_1min_before'] = os.getloadavg()[0]  # other processes on the machine skew the tail
+    results['machine_speed_before'] = measure().describe()  # the host's speed varies: figures need it beside
     try:
         for threads in args.threads:
             torch.set_num_threads(threads)
@@ -84,6 +86,7 @@ def run(args: argparse.Namespace) -> dict:
     if args.with_graph > 0:
         results['with_graph'] = _with_graph(args)
     results['load_average_1min_after'] = os.getloadavg()[0]
+    results['machine_speed_after'] = measure().describe()
     settings = [key for key in results if key.startswith(('threads_', 'workers_'))]
     best = min(settings, key=lambda key: results[key][STOCHASTIC]['p95_ms'])
     p95 = results[best][STOCHASTIC]['p95_ms']
