@@ -94,3 +94,17 @@ def test_a_page_names_its_command_without_the_machine_s_output_directory() -> No
         'dynoslam soak --minutes 30 --write p.md'
     )
     assert page_command(['graph-eval', '--out=/tmp/y', '--episodes', '5']) == 'dynoslam graph-eval --episodes 5'
+
+
+def test_a_page_names_the_arguments_main_ran_and_only_while_it_runs(tmp_path, monkeypatch) -> None:
+    import sys
+
+    from dynoslam_tools.arguments import invocation
+    from dynoslam_tools.cli import main
+
+    monkeypatch.setattr(sys, 'argv', ['pytest', '-q'])
+    page = tmp_path / 'speed.md'
+    argv = ['bench', 'sim', '--steps', '50', '--pedestrians', '2', '--write', str(page)]
+    assert main(argv) == 0
+    assert f'Written by `dynoslam {" ".join(argv)}`' in page.read_text()  # not pytest's command line
+    assert invocation() == ['-q']  # after main: the process's own arguments again

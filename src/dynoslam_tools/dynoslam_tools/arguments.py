@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from typing import Callable
 
 
@@ -101,6 +102,20 @@ def without_option(argv: list[str], option: str) -> list[str]:
         elif not arg.startswith(f'{option}='):
             kept.append(arg)
     return kept
+
+
+_INVOCATION: list[str] = []  # the arguments ``cli.main`` runs: a caller's list, or the command line's
+
+
+def set_invocation(argv: list[str]) -> None:
+    """Record the arguments ``cli.main`` runs, for the pages it writes (``invocation``)."""
+    _INVOCATION[:] = argv
+
+
+def invocation() -> list[str]:
+    """The arguments of the running ``dynoslam`` command: those ``cli.main`` was given (a test's, a script's), else
+    ``sys.argv``'s. A page names the command that wrote it from these."""
+    return list(_INVOCATION) if _INVOCATION else sys.argv[1:]
 
 
 def page_command(argv: list[str]) -> str:

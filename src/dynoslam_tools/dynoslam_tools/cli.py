@@ -27,12 +27,14 @@ from dynoslam_sim.scenario import Reaction, ScenarioFamily
 from dynoslam_tools.arguments import (
     domain_id,
     field_of_view,
+    invocation,
     non_negative_float,
     non_negative_int,
     open_probability,
     positive_float,
     positive_int,
     probability,
+    set_invocation,
 )
 from dynoslam_tools.launcher import timestamp
 from dynoslam_tools.overrides import UsageError, parameter_overrides
@@ -431,14 +433,11 @@ def cmd_bench_planner(args: argparse.Namespace) -> int:
     return 0
 
 
-_INVOCATION: list[str] = []  # the arguments main() runs (a caller's, else sys.argv's): the command a page names
-
-
 def _write_report(path: Path, title: str, report: dict[str, Any], table: str = '') -> None:
     """A Markdown page of one result (settings as key/value rows, then ``table``), with its command."""
     path.parent.mkdir(parents=True, exist_ok=True)
     rows = '\n'.join(f'| {key} | {value} |' for key, value in report.items())
-    command = ' '.join(['dynoslam', *(_INVOCATION or sys.argv[1:])])
+    command = ' '.join(['dynoslam', *invocation()])
     path.write_text(
         f'# {title}\n\nWritten by `{command}` on {time.strftime("%Y-%m-%d %H:%M")}; do not edit by hand.\n\n'
         f'| key | value |\n|---|---|\n{rows}\n' + (f'\n{table}\n' if table else '')
@@ -660,7 +659,15 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     debug = '--debug' in argv
     argv = [a for a in argv if a != '--debug']
-    _INVOCATION[:] = argv
+    set_invocation(argv)
+    try:
+        return _run(argv, debug)
+    finally:
+        set_invocation([])  # a page written after this command names its own, not this one
+
+
+def _run(argv: list[str], debug: bool) -> int:
+    """Parse ``argv`` and run its command; an error as one line and its exit code."""
     positional = [a for a in argv if not a.startswith('-')]
     args = build_parser(' '.join(positional[:2]) if positional[:1] == ['bench'] else next(iter(positional), None)
                         ).parse_args(argv)

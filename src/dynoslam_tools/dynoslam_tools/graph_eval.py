@@ -43,7 +43,7 @@ from dynoslam_experiments.graph_scoring import (
 )
 from dynoslam_experiments.runs import ClosedLoopExperiment, machine, run_closed_loop
 from dynoslam_sim.scenario import generate_scenario
-from dynoslam_tools.arguments import page_command
+from dynoslam_tools.arguments import invocation, page_command
 from dynoslam_tools.overrides import parameter_overrides
 
 CPU_SAMPLE_PERIOD_S = 0.05
@@ -251,7 +251,7 @@ def _write_page(args: argparse.Namespace, table: str, verdicts: str, rows: list[
         'model': args.model, 'rate': args.rate, 'seeds': f'{args.seed}..{args.seed + args.episodes - 1}',
         'association': args.association, 'overrides': ' '.join(args.param) or 'none', **machine(),
     }.items())
-    command = page_command(sys.argv[1:])
+    command = page_command(invocation())
     args.page.parent.mkdir(parents=True, exist_ok=True)
     args.page.write_text(
         f'# Node graph against the in-process closed loop ({args.model}, {args.episodes} episodes)\n\n'

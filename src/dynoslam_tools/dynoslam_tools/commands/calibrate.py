@@ -17,8 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
+from dynoslam_tools.arguments import invocation, positive_int, without_option
 from dynoslam_tools.arguments import parse_seed_ranges as _seed_range
-from dynoslam_tools.arguments import positive_int, without_option
 
 HELP = "fit the stochastic predictor's covariance calibration (model card) and score it on held-out data"
 SIM_STEPS = {'1.0s': 10, '2.0s': 20}  # dt 0.1 s
@@ -67,7 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _command(args: argparse.Namespace) -> str:
     """The command line that reproduces this run (stored in the card's provenance), without ``--cache DIR``
     (where errors were kept changes nothing, and the directory is outside the repository)."""
-    words = without_option(sys.argv[1:], '--cache')
+    words = without_option(invocation(), '--cache')
     return 'dynoslam ' + ' '.join(shlex.quote(w) for w in words) if words else 'dynoslam calibrate'
 
 

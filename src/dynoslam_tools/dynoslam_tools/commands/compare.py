@@ -24,7 +24,7 @@ from dynoslam_predictor.evaluation import Windows
 from dynoslam_predictor.models import WEIGHTS_DIR, load_predictor
 from dynoslam_predictor.provenance import deterministic_torch, git_state, repository_root
 from dynoslam_predictor.scoring import SampleScores, better, calibrated, score
-from dynoslam_tools.arguments import positive_int, seed_ranges
+from dynoslam_tools.arguments import invocation, positive_int, seed_ranges
 from dynoslam_tools.commands.train import generated_seeds
 
 HELP = 'sampling predictors side by side on the test split: ADE/FDE, best of N, coverage, NLL, energy score'
@@ -212,7 +212,8 @@ def variant_lines(variants: dict[str, SampleScores], label: str = '2.0s') -> lis
 def page(args: argparse.Namespace, results: dict[str, list[SampleScores]], summary: dict,
          variants: dict[str, SampleScores] | None = None) -> str:
     """The comparison as a Markdown page."""
-    command = ' '.join(['dynoslam', *sys.argv[1:]]) if sys.argv[1:2] == ['compare'] else 'dynoslam compare'
+    words = invocation()
+    command = ' '.join(['dynoslam', *words]) if words[:1] == ['compare'] else 'dynoslam compare'
     before, after = summary['load_average_1min']
     names = ' vs '.join(f'`{m}`' for m in summary['models'])
     lines = [

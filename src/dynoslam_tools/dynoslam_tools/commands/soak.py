@@ -13,7 +13,7 @@ from typing import Any
 
 from dynoslam_common.readiness import DEFAULT_READY_TIMEOUT_S
 from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
-from dynoslam_tools.arguments import non_negative_float, page_command, positive_float, probability
+from dynoslam_tools.arguments import invocation, non_negative_float, page_command, positive_float, probability
 from dynoslam_tools.soak import INJECTION_PROBABILITY, WARM_UP_S, goals, render_page
 from dynoslam_tools.soak_run import SAMPLE_PERIOD_S, Soak, SoakConfig
 
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
           flush=True)
     if args.page:
         args.page.parent.mkdir(parents=True, exist_ok=True)
-        args.page.write_text(render_page(result, checks, page_command(sys.argv[1:]), time.strftime('%Y-%m-%d %H:%M')))
+        args.page.write_text(render_page(result, checks, page_command(invocation()), time.strftime('%Y-%m-%d %H:%M')))
         args.page.with_suffix('.json').write_text(json.dumps(result.to_json(), indent=1, default=str) + '\n')
     summary = {
         'episodes': result.episode_counts(), 'crashes': [e.process for e in result.crashes],
