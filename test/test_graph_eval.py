@@ -161,6 +161,9 @@ def test_one_short_episode_of_the_real_graph(ros_env, tmp_path) -> None:
     assert row['cpu_s']['total'] > 0.0 and row['wall_s'] > 3.0
     assert result['graph']['episodes'] == 1 and result['in_process'] is None
     assert result['goals']['success rate (graph >= in-process - 3 points)'] == 'unavailable'
+    for moment in ('before', 'after'):  # the host's speed, beside the real-time figures
+        speed = result[f'machine speed {moment}']
+        assert 'a fixed Python loop' in speed and 'GFLOP/s' in speed
 
 
 def test_episode_spec_takes_goal_and_radius_from_the_scenario_and_the_simulator_defaults() -> None:

@@ -42,6 +42,7 @@ from dynoslam_experiments.graph_scoring import (
     summarize,
 )
 from dynoslam_experiments.runs import ClosedLoopExperiment, machine, run_closed_loop
+from dynoslam_experiments.speed_probe import measure as measure_speed
 from dynoslam_sim.scenario import generate_scenario
 from dynoslam_tools.arguments import invocation, page_command
 from dynoslam_tools.overrides import parameter_overrides
@@ -198,6 +199,7 @@ def run_graph_eval(args: argparse.Namespace) -> dict[str, Any]:
         print('[graph-eval] note: the in-process loop runs without the -p overrides', file=sys.stderr)
     temporary = None if args.out else tempfile.TemporaryDirectory(prefix='graph_eval_')
     directory = args.out or Path(temporary.name)
+    speed = {'machine speed before': measure_speed().describe()}  # real-time figures need the host's speed beside
     try:
         episodes = []
         for seed in range(args.seed, args.seed + args.episodes):
@@ -210,6 +212,7 @@ def run_graph_eval(args: argparse.Namespace) -> dict[str, Any]:
     finally:
         if temporary is not None:
             temporary.cleanup()
+    speed['machine speed after'] = measure_speed().describe()
     graph = summarize(episodes)
     in_process = None if args.no_in_process else _in_process(args)
     checks = goals(graph, in_process)
@@ -218,13 +221,13 @@ def run_graph_eval(args: argparse.Namespace) -> dict[str, Any]:
     print(f'{table}\n\nGoals:\n{verdicts}', file=sys.stderr if args.json else sys.stdout, flush=True)
     rows = [e.as_row() for e in episodes]
     if args.page:
-        _write_page(args, table, verdicts, rows)
+        _write_page(args, table, verdicts, rows, speed)
     result: dict[str, Any] = {
         'episodes': args.episodes, 'seeds': [args.seed, args.seed + args.episodes - 1], 'model': args.model,
         'rate': args.rate, 'association': args.association, 'bags': str(args.out / 'bags') if args.out else None,
         'goals': {check.name: check.verdict.value for check in checks},
     }
-    full = {**result, 'graph': graph, 'in_process': in_process, 'per_episode': rows, **machine()}
+    full = {**result, 'graph': graph, 'in_process': in_process, 'per_episode': rows, **speed, **machine()}
     if args.page:  # beside the page, everything: `dynoslam report --graph-eval FILE.json` renders section 4b
         stored = {key: value for key, value in full.items() if key != 'bags'}  # no path of this machine in the repo
         args.page.with_suffix('.json').write_text(json.dumps(stored, indent=1, default=str) + '\n')
@@ -239,7 +242,9 @@ def _short(value: object) -> str:
     return f'{value:.3g}' if isinstance(value, float) and math.isfinite(value) else str(value)
 
 
-def _write_page(args: argparse.Namespace, table: str, verdicts: str, rows: list[dict[str, Any]]) -> None:
+def _write_page(
+    args: argparse.Namespace, table: str, verdicts: str, rows: list[dict[str, Any]], speed: dict[str, str]
+) -> None:
     columns = [k for k in rows[0] if k != 'cpu_s']
     nodes = sorted({n for r in rows for n in r['cpu_s']})
     header = '| ' + ' | '.join([*columns, *(f'CPU {n} [s]' for n in nodes)]) + ' |'
@@ -249,7 +254,7 @@ def _write_page(args: argparse.Namespace, table: str, verdicts: str, rows: list[
         lines.append('| ' + ' | '.join(cells) + ' |')
     settings = '\n'.join(f'| {k} | {v} |' for k, v in {
         'model': args.model, 'rate': args.rate, 'seeds': f'{args.seed}..{args.seed + args.episodes - 1}',
-        'association': args.association, 'overrides': ' '.join(args.param) or 'none', **machine(),
+        'association': args.association, 'overrides': ' '.join(args.param) or 'none', **speed, **machine(),
     }.items())
     command = page_command(invocation())
     args.page.parent.mkdir(parents=True, exist_ok=True)
