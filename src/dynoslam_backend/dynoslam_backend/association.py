@@ -263,7 +263,11 @@ class Associator:
         track.misses = 0
         if track.kind is TrackKind.TENTATIVE and track.hits >= self.config.confirm_hits:
             track.kind = TrackKind.CONFIRMED
-        if track.kind is not TrackKind.STATIC:
+        if track.kind is not TrackKind.STATIC and not track.moved:
+            # The static hypothesis and the moving test decide whether a track is a post; once it has moved it
+            # never is (``moved`` is never reset), so a moved track skips both. Measured (in-process closed loop
+            # without ids, seeds 6000, 6001, 6004, cProfile): the association took 18 ms per sweep, 62 % of it
+            # the velocity fit of pedestrians long known to move.
             track.points = [*track.points[-(self.config.static_steps - 1) :], (self.time, point.copy(), noise.copy())]
             self._update_static_hypothesis(track, point, noise)
             c = self.config
