@@ -358,8 +358,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         forecasts = f', forecasts {args.forecaster}' if args.forecaster else ''
         title = f'Backend evaluation: prior {args.prior}{forecasts}, {args.episodes} episodes'
         _write_report(args.write, title, settings, table)
-        # beside the page, the whole run: `dynoslam report --tracking-eval FILE.json` renders its tracking section
-        args.write.with_suffix('.json').write_text(json.dumps(to_json(run), indent=1, default=str) + '\n')
+        _write_run(args.write, run)  # `dynoslam report --tracking-eval FILE.json` renders its tracking section
     if args.json:
         _emit(to_json(run), True)
     return 0
@@ -411,8 +410,7 @@ def cmd_closed_loop(args: argparse.Namespace) -> int:
         perception = args.perception + (' (sensor without ids)' if args.association == 'none' else '')
         _write_report(args.write, f'Closed loop: {perception} perception, {forecasts}, {crowd}, '
                       f'{args.episodes} episodes from seed {args.seed}', settings, table)
-        # beside the page, the whole run: `dynoslam closed-loop-gap RUN.json --reference OTHER.json` pairs two
-        args.write.with_suffix('.json').write_text(json.dumps(to_json(run), indent=1, default=str) + '\n')
+        _write_run(args.write, run)  # `dynoslam closed-loop-gap RUN.json --reference OTHER.json` pairs two
     if args.json:
         _emit(to_json(run), True)
     return 0
@@ -442,6 +440,13 @@ def _write_report(path: Path, title: str, report: dict[str, Any], table: str = '
         f'# {title}\n\nWritten by `{command}` on {time.strftime("%Y-%m-%d %H:%M")}; do not edit by hand.\n\n'
         f'| key | value |\n|---|---|\n{rows}\n' + (f'\n{table}\n' if table else '')
     )
+
+
+def _write_run(page: Path, run: Any) -> None:
+    """The whole run (``to_json``) as the JSON beside its page, for the commands that read runs back."""
+    from dynoslam_common.records import to_json
+
+    page.with_suffix('.json').write_text(json.dumps(to_json(run), indent=1, default=str) + '\n')
 
 
 def _report_options(parser: argparse.ArgumentParser) -> None:

@@ -74,12 +74,13 @@ def gap_of(run: ClosedLoopRun, reference: ClosedLoopRun, within: float) -> Succe
     differences = episode_differences(run.experiment, reference.experiment)
     if differences:
         raise UsageError('the runs are not of the same episodes: ' + '; '.join(differences))
-    seeds = [range(r.seeds[0], r.seeds[1] + 1) for r in (run, reference)]
-    if not set(seeds[0]) & set(seeds[1]):
-        raise UsageError(f'no seed in common: {run.seeds} and {reference.seeds}')
-    return success_gap(
-        success_by_seed(run.summary, seeds[0]), success_by_seed(reference.summary, seeds[1]), within
-    )
+    run_seeds, reference_seeds = (range(r.seeds[0], r.seeds[1] + 1) for r in (run, reference))
+    try:
+        return success_gap(
+            success_by_seed(run.summary, run_seeds), success_by_seed(reference.summary, reference_seeds), within
+        )
+    except ValueError as error:  # success_gap's: no seed in common
+        raise UsageError(f'{error}: {run.seeds} and {reference.seeds}') from None
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
