@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from dynoslam_experiments.bench_predictor import interleaved_latency, synthetic_history
+from dynoslam_predictor.cvm import CvmPredictor
 from dynoslam_predictor.interface import ForecastBatch, History
-from dynoslam_predictor.models import CvmPredictor
 
 
 class Recording:

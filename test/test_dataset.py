@@ -185,7 +185,7 @@ def test_recording_replays_the_episode_into_the_backend_with_a_learned_forecaste
     from dynoslam_experiments.dataset import load_recording
     from dynoslam_experiments.slam_evaluation import EvaluationConfig, evaluate_online
     from dynoslam_experiments.slam_priors import LearnedForecaster
-    from dynoslam_predictor.models import CvmPredictor
+    from dynoslam_predictor.cvm import CvmPredictor
     from dynoslam_sim.sensors import SensorConfig
 
     recording = load_recording(directory, SEEDS[0])

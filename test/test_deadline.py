@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from dynoslam_predictor.cvm import CvmPredictor
 from dynoslam_predictor.deadline import DeadlineConfig, SamplePolicy
-from dynoslam_predictor.models import CvmPredictor, load_predictor
+from dynoslam_predictor.models import load_predictor
 from dynoslam_predictor.service import ForecastService, ServiceConfig, walking_history
 
 torch.set_num_threads(1)

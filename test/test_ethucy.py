@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from dynoslam_predictor import ethucy
+from dynoslam_predictor.cvm import CvmPredictor
 from dynoslam_predictor.ethucy import (
     FOLDS,
     PREDICTED,
@@ -30,7 +31,6 @@ from dynoslam_predictor.ethucy import (
     windows,
 )
 from dynoslam_predictor.interface import ForecastBatch, History, Trajectories
-from dynoslam_predictor.models import CvmPredictor
 from dynoslam_tools.commands.ethucy import add_arguments as add_ethucy_arguments
 from dynoslam_tools.commands.ethucy import run as run_ethucy
 

@@ -27,8 +27,8 @@ from dynoslam_common.ros_time import from_stamp, to_stamp
 from dynoslam_common.throttle import CauseThrottle, cause_of, one_line
 from dynoslam_msgs.msg import RangeBearing, RangeBearingArray
 from dynoslam_planner.mpc import MpcPlanner, PlannerConfig
+from dynoslam_predictor.cvm import CvmPredictor
 from dynoslam_predictor.interface import History
-from dynoslam_predictor.models import CvmPredictor
 from dynoslam_predictor.service import ForecastService, ServiceConfig
 
 S = 1_000_000_000

@@ -10,7 +10,7 @@ from test_backend_node import Probe, ReferenceCore, make_backend, node_parameter
 from dynoslam_backend.graph import LearnedPriorSteps, MotionPrior
 from dynoslam_common.ros_time import from_stamp
 from dynoslam_experiments.slam_priors import LearnedForecaster
-from dynoslam_predictor.models import CvmPredictor
+from dynoslam_predictor.cvm import CvmPredictor
 from dynoslam_predictor.motion_predictor_node import MotionPredictorNode
 
 LEARNED = {'motion_prior': 'learned', 'publish_predictions': False}

@@ -15,9 +15,9 @@ from dynoslam_common.qos import STEP_QOS
 from dynoslam_common.ros_time import from_stamp, to_stamp
 from dynoslam_msgs.msg import AgentHistory, AgentState, AgentStateArray, PredictionArray
 from dynoslam_msgs.srv import Predict
+from dynoslam_predictor.cvm import CvmPredictor
 from dynoslam_predictor.histories import HistoryBuffer
 from dynoslam_predictor.interface import ForecastBatch, History
-from dynoslam_predictor.models import CvmPredictor
 from dynoslam_predictor.motion_predictor_node import MotionPredictorNode
 from dynoslam_predictor.service import ForecastService, ServiceConfig
 

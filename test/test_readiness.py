@@ -189,3 +189,29 @@ def test_the_launcher_gives_up_after_the_readiness_timeout(tmp_path, capsys) -> 
     assert f'[launch] error: {launcher.error}' in output and 'sent SIGUSR1' not in output
     assert '[launch] sim stopped by SIGINT while starting' in output  # paused, never started
     assert 'started' not in (tmp_path / 'sim.log').read_text().splitlines()
+
+
+def test_a_cvm_predictor_node_starts_without_importing_torch() -> None:
+    """The CVM restart (the soak's, a user's without weights) skips torch's import, most of a learned
+    predictor's start (1.26 s against 0.16 s for the node's import here): in a fresh interpreter, the node's
+    module, its CVM predictor, the thread limits and a warmed-up forecast leave torch unimported; a learned
+    model still gets torch limited to the threads asked for."""
+    import subprocess
+    import sys
+
+    script = (
+        'import sys\n'
+        'import dynoslam_predictor.motion_predictor_node\n'
+        'from dynoslam_predictor.service import ForecastService, ServiceConfig, make_predictor, use_torch_threads\n'
+        "service = ForecastService(make_predictor('cvm'), ServiceConfig(num_samples=4))\n"
+        'use_torch_threads(1)\n'
+        'service.warm_up(3, 8, 0.1, (4,))\n'
+        "print('cvm', 'torch' in sys.modules)\n"
+        "make_predictor('gat')\n"
+        'use_torch_threads(1)\n'
+        'import torch\n'
+        "print('gat', torch.get_num_threads(), torch.get_num_interop_threads())\n"
+    )
+    done = subprocess.run([sys.executable, '-c', script], capture_output=True, text=True, timeout=120, check=False)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split('\n')[:2] == ['cvm False', 'gat 1 1'], done.stdout

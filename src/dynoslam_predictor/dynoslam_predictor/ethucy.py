@@ -20,6 +20,7 @@ import numpy as np
 
 from dynoslam_common.metrics import Calibration, coverage_and_nll
 from dynoslam_common.models import SHIPPED_MODELS, ModelName
+from dynoslam_predictor.cvm import CvmPredictor
 from dynoslam_predictor.interface import WEIGHTS_DIR, ForecastBatch, History, Predictor, Trajectories
 
 DT = 0.4  # [s] 2.5 Hz
@@ -313,8 +314,6 @@ def weights_dir(fold: str, root: Path | None = None) -> Path:
 
 def cvm_factory(fold: str, train: list[Trajectories], val: list[Trajectories]) -> Predictor:
     """Schöller's CVM: the last observed displacement, extrapolated (needs no training)."""
-    from dynoslam_predictor.models import CvmPredictor
-
     return CvmPredictor(velocity_steps=1)
 
 

@@ -8,9 +8,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from dynoslam_predictor.cvm import last_velocities
 from dynoslam_predictor.features import SceneState, state_from_positions
 from dynoslam_predictor.interface import Trajectories
-from dynoslam_predictor.models import forecast_from_samples, last_velocities
+from dynoslam_predictor.models import forecast_from_samples
 from dynoslam_predictor.network import MotionNet, noise_with_silent_first, rollout
 
 COVERAGE_LEVELS = {'1sigma': 1.0, '2sigma': 4.0}  # squared Mahalanobis radius of each ellipse

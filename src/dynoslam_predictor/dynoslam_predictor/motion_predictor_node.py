@@ -94,10 +94,10 @@ class MotionPredictorNode(Node):
             p['horizon'], p['num_samples'], p['min_variance'], p['cvm_acceleration_density'], p['max_pedestrians']
         )
         weights = Path(p['weights_dir']) if p['weights_dir'] else None
-        use_torch_threads(p['torch_threads'])
         if p['forecast_workers'] < 1:
             raise ValueError(f"forecast_workers must be >= 1, got {p['forecast_workers']}")
         predictor = make_predictor(p['model'], weights, p['dt'], p['cvm_acceleration_density'], p['forecast_workers'])
+        use_torch_threads(p['torch_threads'])  # after: a learned model imports torch, CVM never does
         self.core = ForecastService(predictor, config, p['seed'])
         self.buffer = HistoryBuffer(history_length(self.core.predictor), p['dt'])
         self.policy = SamplePolicy(

@@ -15,17 +15,17 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from dynoslam_common.forecasts import CVM_ACCELERATION_DENSITY, PedestrianForecast
 from dynoslam_common.models import ModelName
+from dynoslam_predictor.cvm import CvmPredictor
 from dynoslam_predictor.interface import ForecastBatch, History, Predictor
-from dynoslam_predictor.models import CvmPredictor, load_predictor
 
 
 def make_predictor(
@@ -39,6 +39,8 @@ def make_predictor(
     ``workers`` threads for a stochastic GAT's Monte-Carlo copies)."""
     if ModelName.parse(model) is ModelName.CVM:
         return CvmPredictor(acceleration_density=cvm_acceleration_density)
+    from dynoslam_predictor.models import load_predictor  # torch: only for a learned model (see cvm.py)
+
     return load_predictor(model, weights_dir, dt, workers)
 
 
@@ -99,10 +101,14 @@ def use_torch_threads(threads: int) -> None:
     torch defaults to one thread per core; with the whole graph on 2 cores, two spinning kernel threads
     compete with the backend and the simulator for both cores, where one thread per process leaves the other
     core to them (this small model gains nothing from a second thread even on an idle machine:
-    docs/benchmarks/predictor.md).
+    docs/benchmarks/predictor.md). Without torch imported (a CVM node) only OpenBLAS is limited: importing
+    torch to set its threads would cost CVM its torch-free start.
     """
-    torch.set_num_threads(threads)
     limit_blas_threads(threads)
+    torch = sys.modules.get('torch')
+    if torch is None:
+        return
+    torch.set_num_threads(threads)
     with contextlib.suppress(RuntimeError):  # only settable before the first inter-op work: else it stays
         torch.set_num_interop_threads(threads)
 
