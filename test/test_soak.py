@@ -144,10 +144,13 @@ def test_spinning_a_node_until_it_finishes_keeps_one_callback_on_its_future(ros_
 
 
 def test_a_short_real_soak_has_no_crash_and_the_killed_recorders_bag_holds_what_came_before(ros_env, tmp_path) -> None:
-    """About a minute (80 s at load 15 on 2 cores: start-up, 30 s of soak, the stop, the bag repair): the one
-    test that runs the soak for real, with both kills scaled into it and a CVM predictor (the torch-free restart)."""
-    soak = CliProcess(['soak', '--minutes', '0.5', '--model', 'cvm', '--warm-up', '5', '--sample-period', '2',
-                       '--predictor-kill-at', '0.2', '--recorder-kill-at', '0.6', '--out', str(tmp_path / 'soak'),
+    """About a minute (40 s idle, 62 s beside 14 busy loops on 2 cores: start-up, 45 s of soak, the stop, the bag
+    repair): the one test that runs the soak for real, with both kills scaled into it and a CVM predictor (the
+    torch-free restart). The predictor dies 4.5 s in, during the first episode, and has 40 s to forecast again: a
+    30-s soak that killed it at 6 s saw no forecast before its end on a loaded CI host (a restart that misses the
+    first episode waits for the next one: 8.9 s beside 14 busy loops when it imported torch; 2.8 s now)."""
+    soak = CliProcess(['soak', '--minutes', '0.75', '--model', 'cvm', '--warm-up', '5', '--sample-period', '2',
+                       '--predictor-kill-at', '0.1', '--recorder-kill-at', '0.6', '--out', str(tmp_path / 'soak'),
                        '--write', str(tmp_path / 'soak.md'), '--json'], ros_env)
     assert soak.finish(timeout_s=240.0) == 0, soak.output()
     result = soak.json_result()['result']
@@ -155,7 +158,9 @@ def test_a_short_real_soak_has_no_crash_and_the_killed_recorders_bag_holds_what_
     recorder = result['recorder']
     assert recorder['was_unclosed'] and not recorder['error'], recorder
     assert recorder['expected'] > 20 and recorder['missing'] == 0, recorder  # (no message between episodes)
-    assert math.isfinite(result['predictor']['resumed_after_s']), result['predictor']
+    restarted_log = tmp_path / 'soak' / 'logs' / 'motion_predictor_2.log'
+    assert math.isfinite(result['predictor']['resumed_after_s']), (
+        result['predictor'], result['warnings'], restarted_log.read_text()[-3000:], soak.output()[-3000:])
     assert result['episode_counts']['run'] >= 1 and result['planner']['ticks'] > 0
     assert 'crashes (processes that ended without the soak ending them): 0 <= 0: met' in (
         tmp_path / 'soak.md').read_text()
