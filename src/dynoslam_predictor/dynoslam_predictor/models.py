@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,37 @@ def history_past(history: History, steps: int) -> np.ndarray:
     return np.concatenate([np.full((len(positions), missing, 2), np.nan), positions], axis=1)
 
 
+SAMPLING_FIELD = 'sampling'
+"""Key of a model card's Monte-Carlo sampling settings (absent: independent steps at the trained noise scale)."""
+
+
+@dataclass(frozen=True)
+class Sampling:
+    """How a stochastic model draws its rollouts' noise, chosen after training (the weights stay as trained).
+
+    The noise head is trained by the Gaussian NLL of independent per-step draws, and ``noise_scale`` fitted to
+    the forecast's coverage; a best-of-N score wants other samples: persistent deviations at a smaller scale
+    (``ethucy.tune_sampling`` chooses both on the validation scenes)."""
+
+    correlation: float = 0.0  # AR(1) step-to-step correlation of each rollout's draws (network.noise_with_silent_first)
+    scale_factor: float = 1.0  # on the card's ``noise_scale``
+    provenance: dict | None = None  # how it was chosen: command, commit, validation scores
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.correlation <= 1.0 or not self.scale_factor > 0.0:
+            raise ValueError(f'sampling needs a correlation in [0, 1] and a positive scale, got {self}')
+
+    @classmethod
+    def from_card(cls, card: dict) -> Sampling:
+        data = card.get(SAMPLING_FIELD)
+        if data is None:
+            return cls()
+        return cls(float(data['correlation']), float(data['scale_factor']), data.get('provenance'))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
 class LearnedPredictor:
     """A ``MotionNet`` behind the ``Predictor`` protocol: deterministic, or Monte-Carlo when sampling."""
 
@@ -37,12 +69,13 @@ class LearnedPredictor:
 
     def __init__(
         self, net: MotionNet, dt: float, num_samples: int = 0, noise_scale: float = 1.0,
-        calibration: CovarianceCalibration | None = None, workers: int = 1,
+        calibration: CovarianceCalibration | None = None, workers: int = 1, noise_correlation: float = 0.0,
     ) -> None:
         self.net = net.eval()
         self.dt = dt
         self.num_samples = num_samples  # used when predict() is called with num_samples = 0
         self.noise_scale = noise_scale
+        self.noise_correlation = noise_correlation  # of each rollout's draws over the steps (``Sampling``)
         if calibration is not None:
             check_dt(calibration.dt, dt, 'the covariance calibration')
         self.calibration = calibration  # applied to the Monte-Carlo covariance; None: the raw second moment
@@ -72,7 +105,9 @@ class LearnedPredictor:
             return ForecastBatch(means, np.zeros((*means.shape, 2)), None)
         with torch.inference_mode():
             generator = torch.Generator().manual_seed(seed)
-            noise = noise_with_silent_first(horizon, 1, count + 1, len(history.positions), generator)
+            noise = noise_with_silent_first(
+                horizon, 1, count + 1, len(history.positions), generator, self.noise_correlation
+            )
             state = self._state(history).repeated(count + 1)
             rollouts = self.torch_engine(state, horizon, self.dt, noise, self.noise_scale).double().numpy()
         forecast = forecast_from_samples(rollouts[1:], rollouts[0])
@@ -145,13 +180,15 @@ def predictor_from_state(
     card: dict, state_dict: dict, stochastic: bool = False, workers: int = 1
 ) -> LearnedPredictor:
     """Rebuild a learned predictor from its model card and weights (a stochastic one with the card's covariance
-    calibration, if it has one; its Monte-Carlo copies shared among ``workers`` threads)."""
+    calibration and ``Sampling``, if it has them; its Monte-Carlo copies shared among ``workers`` threads)."""
     net = MotionNet(NetConfig.from_dict(card['network']))
     net.load_state_dict(state_dict)
     kind = GatPredictor if net.config.attention else MlpPredictor
     samples = card['num_samples'] if stochastic else 0
     calibration = from_card(card) if stochastic else None
-    predictor = kind(net, card['dt'], samples, card['noise_scale'], calibration, workers)
+    sampling = Sampling.from_card(card)
+    predictor = kind(net, card['dt'], samples, card['noise_scale'] * sampling.scale_factor, calibration, workers,
+                     sampling.correlation)
     if stochastic:
         predictor.name = ModelName(f'{kind.name}_stochastic')
     return predictor

@@ -137,9 +137,22 @@ def rollout(
     return torch.stack(positions, dim=-1).permute(1, 2, 3, 0)
 
 
-def noise_with_silent_first(horizon: int, groups: int, copies: int, agents: int, generator: torch.Generator) -> Tensor:
+def noise_with_silent_first(
+    horizon: int, groups: int, copies: int, agents: int, generator: torch.Generator, correlation: float = 0.0
+) -> Tensor:
     """Standard normal draws (T, groups * copies, A, 2) for ``state.repeated(copies)``; the first copy of every group
-    gets none: it is the noise-free rollout the Monte-Carlo forecast is centred on."""
+    gets none: it is the noise-free rollout the Monte-Carlo forecast is centred on.
+
+    ``correlation`` rho in [0, 1] makes each copy's draws an AR(1) sequence over the steps, n_t = rho n_(t-1) +
+    sqrt(1 - rho^2) e_t, every n_t still standard normal: 0 is independent steps (the draws as they were), 1 one
+    draw held for the whole rollout (a persistent turn or change of pace, as Schöller's sampled-heading CVM).
+    """
+    if not 0.0 <= correlation <= 1.0:
+        raise ValueError(f'noise correlation must be in [0, 1], got {correlation}')
     noise = torch.randn((horizon, groups, copies, agents, 2), generator=generator)
+    if correlation > 0.0:
+        innovation = math.sqrt(1.0 - correlation * correlation)
+        for step in range(1, horizon):
+            noise[step] = correlation * noise[step - 1] + innovation * noise[step]
     noise[:, :, 0] = 0.0
     return noise.flatten(1, 2)

@@ -47,6 +47,7 @@ USAGE_ERROR = 2  # exit code of a bad argument, override or bag (argparse's own)
 PACKAGE_COMMANDS: dict[str, str] = {
     'generate': 'generate',
     'ethucy': 'ethucy',
+    'ethucy-sampling': 'ethucy_sampling',
     'train': 'train',
     'card': 'card',
     'report': 'report',
@@ -61,6 +62,8 @@ PACKAGE_COMMANDS: dict[str, str] = {
 PACKAGE_COMMAND_HELP = {
     'generate': 'generate the simulated pedestrian dataset (Parquet)',
     'ethucy': 'leave-one-scene-out forecasting on ETH/UCY',
+    'ethucy-sampling': 'choose the ETH/UCY stochastic GAT sampling on the validation scenes (best of N), store it, '
+    'score it',
     'train': 'train the MLP or GAT predictor (or the flow head on the GAT) on a generated dataset (CPU)',
     'card': 'check that a model card reproduces its weights (check), or recompute its metrics (metrics)',
     'report': "regenerate docs/RESULTS.md, docs/figures/*.png and README's results block (about 45 min)",

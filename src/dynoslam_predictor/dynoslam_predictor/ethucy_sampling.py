@@ -1,0 +1,128 @@
+"""How the per-fold ETH/UCY stochastic GATs draw their samples, chosen on the validation scenes (ROS-free).
+
+The noise head is trained by the Gaussian NLL of independent per-step draws and the noise scale fitted to the
+forecast's coverage. Best-of-20 scores twenty samples by the one nearest the truth: it wants samples that are
+different plausible paths, and independent per-step draws mostly wiggle about one. Persistent draws (the
+AR(1) ``Sampling.correlation`` near 1: a turn or a change of pace kept for the whole rollout, as Schöller's
+sampled-heading CVM) at a smaller scale are such paths. Measured (Dec 24, shipped fold weights, 20 samples):
+validation best-of-20 0.266 / 0.444 m with the trained sampling against 0.217 / 0.399 m with correlation 1 at
+0.3 of the noise scale; the means do not change (the noise-free rollout).
+
+:func:`tune` scores a grid of (correlation, scale factor) on every fold's validation scenes and chooses the one
+with the smallest mean best-of-N ADE + FDE over the folds; the test scenes are never looked at.
+:func:`save` writes it into each fold's card (``models.SAMPLING_FIELD``); the published covariance is the
+covariance calibration's job (``dynoslam calibrate --data ethucy``), fitted after it.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dynoslam_common.models import ModelName
+from dynoslam_predictor.ethucy import DT, FOLDS, evaluate_scenes, load_files, weights_dir
+from dynoslam_predictor.models import SAMPLING_FIELD, LearnedPredictor, Sampling, load_predictor
+
+CORRELATIONS = (0.0, 0.5, 0.8, 0.9, 0.95, 1.0)
+"""AR(1) step-to-step correlations of the grid (0: the draws as trained)."""
+SCALE_FACTORS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0)
+"""Factors on each card's trained noise scale."""
+
+
+@dataclass(frozen=True)
+class SamplingScore:
+    """Validation best-of-N of one sampling, per fold and its mean over the folds [m]."""
+
+    correlation: float
+    scale_factor: float
+    folds: dict[str, tuple[float, float]]  # fold -> (best-of-N ADE, FDE)
+
+    @property
+    def best_ade(self) -> float:
+        return float(np.mean([ade for ade, _ in self.folds.values()]))
+
+    @property
+    def best_fde(self) -> float:
+        return float(np.mean([fde for _, fde in self.folds.values()]))
+
+    @property
+    def objective(self) -> float:
+        """What :func:`tune` minimises: mean best-of-N ADE + FDE [m]."""
+        return self.best_ade + self.best_fde
+
+
+@dataclass(frozen=True)
+class SamplingTuning:
+    """The grid's validation scores and the chosen sampling."""
+
+    model: str
+    samples: int  # N of best-of-N
+    seed: int  # the window at step t samples with seed + t
+    scores: list[SamplingScore]
+
+    @property
+    def chosen(self) -> SamplingScore:
+        return min(self.scores, key=lambda score: score.objective)
+
+    def score(self, correlation: float, scale_factor: float) -> SamplingScore:
+        return next(s for s in self.scores if (s.correlation, s.scale_factor) == (correlation, scale_factor))
+
+
+def trained_noise_scale(model: str, fold: str, root: Path | None = None) -> float:
+    """The noise scale in the fold's card, as trained (the factor applies to it)."""
+    card = json.loads((weights_dir(fold, root) / f'{ModelName.parse(model).network}.json').read_text())
+    return float(card['noise_scale'])
+
+
+def with_sampling(predictor: LearnedPredictor, trained_scale: float, correlation: float, factor: float) -> None:
+    """Set ``predictor`` to draw with ``correlation`` at ``factor`` times the trained noise scale."""
+    predictor.noise_scale = trained_scale * factor
+    predictor.noise_correlation = correlation
+
+
+def tune(
+    model: str = 'gat_stochastic',
+    folds: Sequence[str] = tuple(FOLDS),
+    data_dir: Path | None = None,
+    samples: int = 20,
+    seed: int = 0,
+    correlations: Sequence[float] = CORRELATIONS,
+    factors: Sequence[float] = SCALE_FACTORS,
+    root: Path | None = None,
+) -> SamplingTuning:
+    """Best-of-``samples`` of every (correlation, factor) on each fold's validation scenes (shipped weights under
+    ``root``, default the package's)."""
+    if not ModelName.parse(model).stochastic:
+        raise ValueError(f'{model} does not sample')
+    per_fold: dict[tuple[float, float], dict[str, tuple[float, float]]] = {}
+    for fold in folds:
+        predictor = load_predictor(model, weights_dir(fold, root), dt=DT)
+        trained = trained_noise_scale(model, fold, root)
+        scenes = load_files(FOLDS[fold].val, data_dir)
+        for correlation in correlations:
+            for factor in factors:
+                with_sampling(predictor, trained, correlation, factor)
+                metrics = evaluate_scenes(scenes, predictor, samples, seed)
+                per_fold.setdefault((correlation, factor), {})[fold] = (metrics.best_ade, metrics.best_fde)
+    scores = [SamplingScore(c, f, folds_scores) for (c, f), folds_scores in per_fold.items()]
+    return SamplingTuning(model, samples, seed, scores)
+
+
+def save(tuning: SamplingTuning, provenance: dict, root: Path | None = None) -> list[Path]:
+    """Write the chosen sampling into each tuned fold's card (every other field unchanged); the cards written."""
+    chosen = tuning.chosen
+    written = []
+    for fold in chosen.folds:
+        path = weights_dir(fold, root) / f'{ModelName.parse(tuning.model).network}.json'
+        card = json.loads(path.read_text())
+        validation = {'best_ade': chosen.best_ade, 'best_fde': chosen.best_fde, 'samples': tuning.samples,
+                      'fold': list(chosen.folds[fold])}
+        sampling = Sampling(chosen.correlation, chosen.scale_factor, {**provenance, 'validation': validation})
+        card[SAMPLING_FIELD] = sampling.to_dict()
+        path.write_text(json.dumps(card, indent=1) + '\n')
+        written.append(path)
+    return written
