@@ -45,9 +45,10 @@ def test_a_card_without_sampling_draws_as_trained_and_bad_sampling_is_refused() 
             Sampling(correlation, factor)
 
 
-TABLE = {  # (correlation, factor) -> best-of-N ADE, FDE of the stand-in: the smallest ADE is not the smallest sum
-    (0.0, 0.5): (0.32, 0.70), (0.0, 1.0): (0.30, 0.50), (0.5, 0.5): (0.20, 0.60), (0.5, 1.0): (0.28, 0.52),
-    (1.0, 0.5): (0.25, 0.40), (1.0, 1.0): (0.31, 0.66),
+TABLE = {  # (correlation, factor) -> best-of-N ADE, FDE and NLL of the stand-in: (1, 0.5) has the smallest sum
+    # but a worse NLL than the trained (0, 1); of the others (0.5, 1) has the smallest sum (not the smallest ADE)
+    (0.0, 0.5): (0.32, 0.70, 0.9), (0.0, 1.0): (0.30, 0.50, 1.0), (0.5, 0.5): (0.20, 0.60, 1.0),
+    (0.5, 1.0): (0.28, 0.49, 0.8), (1.0, 0.5): (0.25, 0.40, 2.0), (1.0, 1.0): (0.31, 0.66, 1.1),
 }
 
 
@@ -62,9 +63,9 @@ def _copy_fold_cards(root: Path) -> None:
 def test_the_choice_is_the_smallest_validation_objective_the_test_scenes_unread_and_saved_to_each_card(
     monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
-    """A stand-in scorer whose best-of-N depends on the predictor's sampling: the grid point with the smallest
-    ADE + FDE is chosen (not the smallest ADE), only val/ files are read, and each card gets the choice applied
-    to its own trained noise scale when loaded."""
+    """A stand-in scorer whose scores depend on the predictor's sampling: of the grid points whose NLL is no worse
+    than the trained sampling's, the one with the smallest ADE + FDE is chosen, only val/ files are read, and
+    each card gets the choice applied to its own trained noise scale when loaded."""
     _copy_fold_cards(tmp_path)
     read: list[str] = []
     monkeypatch.setattr(ethucy_sampling, 'load_files', lambda names, data_dir=None: read.extend(names) or [])
@@ -72,8 +73,8 @@ def test_the_choice_is_the_smallest_validation_objective_the_test_scenes_unread_
 
     def score(scenes, predictor, samples, seed):
         factor = round(predictor.noise_scale / trained[fold_of[id(predictor)]], 6)
-        ade, fde = TABLE[(predictor.noise_correlation, factor)]
-        return SimpleNamespace(best_ade=ade, best_fde=fde)
+        ade, fde, nll = TABLE[(predictor.noise_correlation, factor)]
+        return SimpleNamespace(best_ade=ade, best_fde=fde, calibration=SimpleNamespace(nll=nll))
 
     fold_of: dict[int, str] = {}
     real_load = ethucy_sampling.load_predictor
@@ -89,30 +90,33 @@ def test_the_choice_is_the_smallest_validation_objective_the_test_scenes_unread_
                                   root=tmp_path)
     assert read and all(name.startswith('val/') for name in read)
     assert len(tuning.scores) == len(TABLE)
-    assert (tuning.chosen.correlation, tuning.chosen.scale_factor) == (1.0, 0.5)
-    assert tuning.chosen.objective == pytest.approx(0.65)
+    assert min(tuning.scores, key=lambda score: score.objective).correlation == 1.0  # excluded by its NLL
+    assert (tuning.chosen.correlation, tuning.chosen.scale_factor) == (0.5, 1.0)
+    assert tuning.chosen.objective == pytest.approx(0.77) and tuning.trained.mean_nll == pytest.approx(1.0)
     before = json.loads((weights_dir('ETH', tmp_path) / 'gat.json').read_text())
     written = ethucy_sampling.save(tuning, {'command': 'test', 'commit': None, 'dirty': None}, tmp_path)
     assert len(written) == 5
     after = json.loads((weights_dir('ETH', tmp_path) / 'gat.json').read_text())
     assert {k: v for k, v in after.items() if k != SAMPLING_FIELD} == {
         k: v for k, v in before.items() if k != SAMPLING_FIELD}
-    assert after[SAMPLING_FIELD]['provenance']['validation']['best_ade'] == pytest.approx(0.25)
+    assert after[SAMPLING_FIELD]['provenance']['validation']['best_ade'] == pytest.approx(0.28)
     predictor = real_load('gat_stochastic', weights_dir('ETH', tmp_path), dt=0.4)
-    assert predictor.noise_correlation == 1.0
-    assert predictor.noise_scale == pytest.approx(0.5 * trained['ETH'])
+    assert predictor.noise_correlation == 0.5
+    assert predictor.noise_scale == pytest.approx(trained['ETH'])
 
 
 def test_the_page_computes_its_verdicts_from_the_held_out_means() -> None:
     from dynoslam_tools.commands.ethucy_sampling import _page
 
-    scores = [ethucy_sampling.SamplingScore(c, f, {'ETH': (0.2 + c / 10, 0.4)}) for c in (0.0, 1.0) for f in (1.0,)]
+    scores = [ethucy_sampling.SamplingScore(c, f, {'ETH': (0.2 + c / 10, 0.4)}, {'ETH': 1.0})
+              for c in (0.0, 1.0) for f in (1.0,)]
     tuning = ethucy_sampling.SamplingTuning('gat_stochastic', 20, 0, scores)
-    test = {'trained': {'ETH': (0.32, 0.54)}, 'chosen': {'ETH': (0.31, 0.50)}}
+    test = {'trained': {'ETH': (0.32, 0.54, 1.2)}, 'chosen': {'ETH': (0.31, 0.50, 1.3)}}
     means = {name: folds['ETH'] for name, folds in test.items()}
     met = {'best_ade': means['chosen'][0] <= GOALS.best_ade, 'best_fde': means['chosen'][1] <= GOALS.best_fde}
     page = _page(tuning, test, means, met, GOALS)
-    assert '**0.200 / 0.400**' in page  # the chosen grid point: correlation 0
+    assert '**0.200 / 0.400 (1.00)**' in page  # the chosen grid point: correlation 0
+    assert '| 0.310 / 0.500 | 1.30 |' in page
     assert 'best-of-20 ADE ≤ 0.3 m: 0.310 → **not met**' in page
     assert 'best-of-20 FDE ≤ 0.55 m: 0.500 → **met**' in page
 
@@ -126,3 +130,10 @@ def test_the_shipped_fold_cards_carry_the_sampling_their_page_chose() -> None:
         assert predictor.noise_correlation == sampling.correlation
         assert predictor.noise_scale == pytest.approx(card['noise_scale'] * sampling.scale_factor)
         assert sampling.provenance is not None and 'ethucy-sampling' in sampling.provenance['command']
+
+
+def test_a_grid_without_the_trained_sampling_is_refused() -> None:
+    with pytest.raises(ValueError, match='trained sampling'):
+        ethucy_sampling.tune('gat_stochastic', ('ETH',), None, 20, 0, (0.5, 1.0), (0.5, 1.0))
+    with pytest.raises(ValueError, match='does not sample'):
+        ethucy_sampling.tune('gat', ('ETH',))

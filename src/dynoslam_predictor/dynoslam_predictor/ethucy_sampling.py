@@ -9,14 +9,17 @@ validation best-of-20 0.266 / 0.444 m with the trained sampling against 0.217 / 
 0.3 of the noise scale; the means do not change (the noise-free rollout).
 
 :func:`tune` scores a grid of (correlation, scale factor) on every fold's validation scenes and chooses the one
-with the smallest mean best-of-N ADE + FDE over the folds; the test scenes are never looked at.
-:func:`save` writes it into each fold's card (``models.SAMPLING_FIELD``); the published covariance is the
-covariance calibration's job (``dynoslam calibrate --data ethucy``), fitted after it.
+with the smallest mean best-of-N ADE + FDE over the folds among those whose forecast Gaussian (mean and
+covariance, what the node publishes) has a mean NLL over the predicted steps no worse than with the trained
+sampling: samples better for best of N, not a worse summary. Unconstrained, the choice was correlation 1 at 0.3
+(held-out best of 20 0.285 / 0.516 m) with a validation NLL of 1.61 against 0.47 nats as trained (5.38 against
+1.17 on the held-out scenes). The test scenes are never looked at.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +34,8 @@ CORRELATIONS = (0.0, 0.5, 0.8, 0.9, 0.95, 1.0)
 """AR(1) step-to-step correlations of the grid (0: the draws as trained)."""
 SCALE_FACTORS = (0.2, 0.3, 0.4, 0.5, 0.6, 0.8, 1.0)
 """Factors on each card's trained noise scale."""
+TRAINED = (0.0, 1.0)
+"""(correlation, factor) of the trained sampling: in every grid, the bound on the NLL."""
 
 
 @dataclass(frozen=True)
@@ -40,6 +45,7 @@ class SamplingScore:
     correlation: float
     scale_factor: float
     folds: dict[str, tuple[float, float]]  # fold -> (best-of-N ADE, FDE)
+    nll: dict[str, float]  # fold -> mean Gaussian NLL [nats] over every predicted step (inf: a covariance not PD)
 
     @property
     def best_ade(self) -> float:
@@ -48,6 +54,10 @@ class SamplingScore:
     @property
     def best_fde(self) -> float:
         return float(np.mean([fde for _, fde in self.folds.values()]))
+
+    @property
+    def mean_nll(self) -> float:
+        return float(np.mean(list(self.nll.values())))
 
     @property
     def objective(self) -> float:
@@ -65,8 +75,15 @@ class SamplingTuning:
     scores: list[SamplingScore]
 
     @property
+    def trained(self) -> SamplingScore:
+        """The trained sampling (independent steps at the trained noise scale): the NLL bound."""
+        return self.score(*TRAINED)
+
+    @property
     def chosen(self) -> SamplingScore:
-        return min(self.scores, key=lambda score: score.objective)
+        """The smallest objective among the samplings whose mean NLL is no worse than the trained one's."""
+        bound = self.trained.mean_nll
+        return min((s for s in self.scores if s.mean_nll <= bound), key=lambda score: score.objective)
 
     def score(self, correlation: float, scale_factor: float) -> SamplingScore:
         return next(s for s in self.scores if (s.correlation, s.scale_factor) == (correlation, scale_factor))
@@ -98,7 +115,10 @@ def tune(
     ``root``, default the package's)."""
     if not ModelName.parse(model).stochastic:
         raise ValueError(f'{model} does not sample')
+    if TRAINED[0] not in correlations or TRAINED[1] not in factors:
+        raise ValueError(f'the grid must hold the trained sampling {TRAINED}: it bounds the NLL')
     per_fold: dict[tuple[float, float], dict[str, tuple[float, float]]] = {}
+    nll: dict[tuple[float, float], dict[str, float]] = {}
     for fold in folds:
         predictor = load_predictor(model, weights_dir(fold, root), dt=DT)
         trained = trained_noise_scale(model, fold, root)
@@ -108,7 +128,9 @@ def tune(
                 with_sampling(predictor, trained, correlation, factor)
                 metrics = evaluate_scenes(scenes, predictor, samples, seed)
                 per_fold.setdefault((correlation, factor), {})[fold] = (metrics.best_ade, metrics.best_fde)
-    scores = [SamplingScore(c, f, folds_scores) for (c, f), folds_scores in per_fold.items()]
+                calibration = metrics.calibration
+                nll.setdefault((correlation, factor), {})[fold] = math.inf if calibration is None else calibration.nll
+    scores = [SamplingScore(c, f, folds_scores, nll[(c, f)]) for (c, f), folds_scores in per_fold.items()]
     return SamplingTuning(model, samples, seed, scores)
 
 
@@ -119,7 +141,8 @@ def save(tuning: SamplingTuning, provenance: dict, root: Path | None = None) -> 
     for fold in chosen.folds:
         path = weights_dir(fold, root) / f'{ModelName.parse(tuning.model).network}.json'
         card = json.loads(path.read_text())
-        validation = {'best_ade': chosen.best_ade, 'best_fde': chosen.best_fde, 'samples': tuning.samples,
+        validation = {'best_ade': chosen.best_ade, 'best_fde': chosen.best_fde, 'nll': chosen.mean_nll,
+                      'trained_nll': tuning.trained.mean_nll, 'samples': tuning.samples,
                       'fold': list(chosen.folds[fold])}
         sampling = Sampling(chosen.correlation, chosen.scale_factor, {**provenance, 'validation': validation})
         card[SAMPLING_FIELD] = sampling.to_dict()

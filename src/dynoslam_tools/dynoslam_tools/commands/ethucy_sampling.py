@@ -5,6 +5,7 @@ store it in the fold cards, and score the choice against the trained sampling on
 from __future__ import annotations
 
 import argparse
+import math
 import shlex
 import sys
 from pathlib import Path
@@ -63,15 +64,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                                                                  chosen.scale_factor))):
             ethucy_sampling.with_sampling(predictor, trained, correlation, factor)
             metrics = evaluate_scenes(scenes, predictor, args.samples, args.seed)
-            test[name][fold] = (metrics.best_ade, metrics.best_fde)
-    means = {name: tuple(sum(v[i] for v in per_fold.values()) / len(per_fold) for i in (0, 1))
+            nll = math.inf if metrics.calibration is None else metrics.calibration.nll
+            test[name][fold] = (metrics.best_ade, metrics.best_fde, nll)
+    means = {name: tuple(sum(v[i] for v in per_fold.values()) / len(per_fold) for i in (0, 1, 2))
              for name, per_fold in test.items()}
     met = {'best_ade': means['chosen'][0] <= GOALS.best_ade, 'best_fde': means['chosen'][1] <= GOALS.best_fde}
     result = {
         'model': args.model, 'samples': args.samples, 'seed': args.seed, 'folds': list(args.folds),
         'chosen': {'correlation': chosen.correlation, 'scale_factor': chosen.scale_factor,
-                   'validation': [chosen.best_ade, chosen.best_fde]},
-        'trained_validation': _pair(tuning, 0.0, 1.0),
+                   'validation': [chosen.best_ade, chosen.best_fde, chosen.mean_nll]},
+        'trained_validation': [tuning.trained.best_ade, tuning.trained.best_fde, tuning.trained.mean_nll],
         'test': {name: {'mean': list(means[name]), 'folds': {f: list(v) for f, v in folds.items()}}
                  for name, folds in test.items()},
         'met': met, 'saved': args.save,
@@ -82,14 +84,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         args.page.write_text(page)
     print(page, file=sys.stderr)
     return result
-
-
-def _pair(tuning, correlation: float, factor: float) -> list[float] | None:
-    try:
-        score = tuning.score(correlation, factor)
-    except StopIteration:
-        return None
-    return [score.best_ade, score.best_fde]
 
 
 def _page(tuning, test: dict, means: dict, met: dict, goals) -> str:
@@ -103,16 +97,18 @@ def _page(tuning, test: dict, means: dict, met: dict, goals) -> str:
         cells = []
         for factor in factors:
             score = tuning.score(correlation, factor)
-            text = f'{score.best_ade:.3f} / {score.best_fde:.3f}'
+            text = f'{score.best_ade:.3f} / {score.best_fde:.3f} ({score.mean_nll:.2f})'
             cells.append(f'**{text}**' if score is chosen else text)
         grid.append(f'| {correlation:g} | ' + ' | '.join(cells) + ' |')
     folds = list(test['trained'])
-    rows = ['| sampling | ' + ' | '.join(folds) + ' | mean |', '|---|' + '---|' * (len(folds) + 1)]
+    rows = ['| sampling | ' + ' | '.join(folds) + ' | mean | mean NLL [nats] |',
+            '|---|' + '---|' * (len(folds) + 2)]
     for name, label in (('trained', 'trained (independent steps, trained noise scale)'),
                         ('chosen', f'chosen (correlation {chosen.correlation:g}, '
                                    f'{chosen.scale_factor:g} x the noise scale)')):
         cells = [f'{test[name][f][0]:.3f} / {test[name][f][1]:.3f}' for f in folds]
-        rows.append(f'| {label} | ' + ' | '.join(cells) + f' | {means[name][0]:.3f} / {means[name][1]:.3f} |')
+        rows.append(f'| {label} | ' + ' | '.join(cells)
+                    + f' | {means[name][0]:.3f} / {means[name][1]:.3f} | {means[name][2]:.2f} |')
     verdict = {True: 'met', False: 'not met'}
     lines = [
         f'# Sampling of the ETH/UCY `{tuning.model}` (best of {tuning.samples}), chosen on the validation scenes',
@@ -123,9 +119,12 @@ def _page(tuning, test: dict, means: dict, met: dict, goals) -> str:
         'Each rollout\'s noise is an AR(1) sequence over the steps with the given correlation (0: independent '
         'steps, as trained; 1: one draw held for the whole rollout) at the given factor times the fold card\'s '
         'trained noise scale (`dynoslam_predictor.ethucy_sampling`). The choice is the smallest mean over the '
-        'folds of best-of-N ADE + FDE on the folds\' `val/` files; the held-out scenes are scored afterwards.',
+        'folds of best-of-N ADE + FDE on the folds\' `val/` files among the samplings whose forecast Gaussian '
+        '(the published mean and covariance) has a mean NLL over the predicted steps no worse than with the '
+        f'trained sampling ({tuning.trained.mean_nll:.2f} nats); the held-out scenes are scored afterwards.',
         '',
-        f'## Validation scenes: best-of-{tuning.samples} ADE / FDE [m], mean over the folds (chosen in bold)',
+        f'## Validation scenes: best-of-{tuning.samples} ADE / FDE [m] (NLL [nats]), mean over the folds '
+        '(chosen in bold)',
         '',
         *grid,
         '',
