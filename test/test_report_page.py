@@ -268,6 +268,11 @@ def test_the_cost_section_names_the_machine_speed_it_was_measured_at() -> None:
             'thread; medians of 9)') in page
     section = page[page.index('## 6. Cost'):]
     assert section.index('Machine speed at the start') < section.index('| what |')
+    from dynoslam_experiments.report_page import forecast_cost_goal
+
+    check = forecast_cost_goal(timed)  # a host-dependent verdict carries the host's speed
+    assert check.measured.endswith('ms (host: Python loop 12.3 ms, 22 GFLOP/s)')
+    assert forecast_cost_goal(results(True)).measured.endswith(' ms')  # no probe: the figure alone
 
 
 def test_results_json_round_trip(tmp_path: Path) -> None:

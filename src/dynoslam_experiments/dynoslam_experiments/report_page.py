@@ -554,9 +554,11 @@ def closed_loop_goals(results: ReportResults) -> list[GoalCheck]:
 def forecast_cost_goal(results: ReportResults) -> GoalCheck | None:
     if results.cost is None:
         return None
-    p95, bound = results.cost.crowds[15].forecast.p95, GOALS.forecast_p95_ms
+    p95, bound, speed = results.cost.crowds[15].forecast.p95, GOALS.forecast_p95_ms, results.cost.speed
+    # the verdict is this host's at this hour: its speed beside the figure (it varied 5x in Python across sessions)
+    host = '' if speed is None else f' (host: Python loop {speed.python_ms:.1f} ms, {speed.gemm_gflops:.0f} GFLOP/s)'
     return GoalCheck(f'stochastic forecast, 15 pedestrians x 32 samples x 20 steps, p95 ≤ {bound:g} ms',
-                     f'{p95:.1f} ms', p95 <= bound)
+                     f'{p95:.1f} ms{host}', p95 <= bound)
 
 
 def goal_checks(results: ReportResults) -> list[GoalCheck]:
