@@ -270,6 +270,9 @@ def test_the_cost_section_names_the_machine_speed_it_was_measured_at() -> None:
     assert section.index('Machine speed at the start') < section.index('| what |')
     from dynoslam_experiments.report_page import forecast_cost_goal
 
+    untimed = '\n'.join(headline(results(True)))
+    assert 'MPC solve p95' in untimed and 'on a host' not in untimed  # no probe: no host clause
+    assert 'on a host whose fixed Python loop took 12.3 ms' in '\n'.join(headline(timed))
     check = forecast_cost_goal(timed)  # a host-dependent verdict carries the host's speed
     assert check.measured.endswith('ms (host: Python loop 12.3 ms, 22 GFLOP/s)')
     assert forecast_cost_goal(results(True)).measured.endswith(' ms')  # no probe: the figure alone

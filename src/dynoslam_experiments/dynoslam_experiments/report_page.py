@@ -767,11 +767,14 @@ def headline(results: ReportResults) -> list[str]:
         )
     cost_check = forecast_cost_goal(results)
     if results.cost is not None and cost_check is not None:
-        crowd = results.cost.crowds[15]
+        crowd, speed = results.cost.crowds[15], results.cost.speed
+        host = '' if speed is None else (
+            f' on a host whose fixed Python loop took {speed.python_ms:.1f} ms (speed_probe: the shared host\'s speed '
+            'varies between sessions, and the latencies with it)')
         lines.append(
             f'- Cost with 15 pedestrians: backend update p95 {crowd.backend.p95:.1f} ms, stochastic forecast p95 '
             f'{crowd.forecast.p95:.1f} ms (goal ≤ {GOALS.forecast_p95_ms:g} ms: {cost_check.verdict}), MPC solve p95 '
-            f'{crowd.mpc.p95:.1f} ms.'
+            f'{crowd.mpc.p95:.1f} ms{host}.'
         )
     return lines
 
