@@ -9,6 +9,7 @@ scene: the evaluated pedestrians are not marked in the ``History``.
 from __future__ import annotations
 
 import functools
+import json
 import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
@@ -19,7 +20,7 @@ from typing import NamedTuple
 import numpy as np
 
 from dynoslam_common.metrics import Calibration, coverage_and_nll
-from dynoslam_common.models import SHIPPED_MODELS, ModelName
+from dynoslam_common.models import MEASURED_MODELS, ModelName
 from dynoslam_predictor.cvm import CvmPredictor
 from dynoslam_predictor.interface import WEIGHTS_DIR, ForecastBatch, History, Predictor, Trajectories
 
@@ -27,7 +28,7 @@ DT = 0.4  # [s] 2.5 Hz
 FRAME_STEP = 10  # frame ids per step
 OBSERVED, PREDICTED = 8, 12
 DATA_ENV = 'DYNOSLAM_ETHUCY'
-MODELS = tuple(m.value for m in SHIPPED_MODELS)
+MODELS = tuple(m.value for m in MEASURED_MODELS)
 
 
 @dataclass(frozen=True)
@@ -344,6 +345,8 @@ def train_fold(
     from dynoslam_predictor.training import TrainingConfig, save
     from dynoslam_predictor.training import train as fit
 
+    if ModelName.parse(model) is ModelName.GAT_FLOW:
+        return _train_flow_fold(fold, train, val, seed, training)
     config = TrainingConfig(
         history=OBSERVED - 1,
         horizon=PREDICTED,
@@ -371,6 +374,45 @@ def train_fold(
             card['provenance'] |= commands(argv, card['log']['steps'], '--minutes', output)
         save(predictor, card, weights_dir(fold, training.save_to), stem)
     return predictor_from_state(card, predictor.net.state_dict(), stochastic=ModelName.parse(model).stochastic)
+
+
+def _train_flow_fold(
+    fold: str, train: list[Trajectories], val: list[Trajectories], seed: int, training: FoldTraining
+) -> Predictor:
+    """The flow head on the fold's shipped GAT (frozen; its weights' SHA-256 in the card), trained
+    as the simulated one (``flow.train_flow``) on the fold's windows: 12 steps, metrics at 2.4 and 4.8 s. No
+    rotation augmentation: the encoder's features are in each agent's ego frame already (see ``train_fold``)."""
+    import torch
+
+    from dynoslam_predictor.evaluation import Windows
+    from dynoslam_predictor.flow import FlowConfig, FlowTrainingConfig, save_flow, train_flow
+    from dynoslam_predictor.provenance import commands, files_sha256
+
+    encoder_dir = weights_dir(fold)
+    encoder_card = json.loads((encoder_dir / 'gat.json').read_text())
+    encoder_state = torch.load(encoder_dir / 'gat.pt', weights_only=True)
+    history = encoder_card['network']['features']['history']
+    config = FlowTrainingConfig(max_minutes=training.minutes, metric_times=(DT * PREDICTED / 2, DT * PREDICTED))
+    if training.max_steps is not None:
+        config = replace(config, max_steps=training.max_steps)
+    if training.eval_every is not None:
+        config = replace(config, eval_every=training.eval_every)
+    budget = 'no time budget' if training.minutes is None else f'at most {training.minutes} min'
+    print(f'[ethucy] fold {fold}: training gat_flow on {len(train)} scenes, {budget}', file=sys.stderr)
+    predictor, card = train_flow(Windows(train, history, PREDICTED), Windows(val, history, PREDICTED), seed,
+                                 encoder_card, encoder_state, config, FlowConfig(horizon=PREDICTED), progress=False)
+    spec = FOLDS[fold]
+    card['data'] |= {'fold': fold, 'train_files': list(spec.train), 'val_files': list(spec.val),
+                     'encoder': f'{weights_dir(fold, Path()).as_posix()}/gat.json'}
+    root = training.data_dir or default_data_dir()
+    card['provenance']['data_sha256'] = files_sha256([root / name for name in (*spec.train, *spec.val)], root)
+    if training.command is not None:
+        argv = [fold if part == '{fold}' else part for part in training.command]
+        output = f'{weights_dir(fold, Path()).as_posix()}/gat_flow.json'
+        card['provenance'] |= commands(argv, card['log']['steps'], '--minutes', output)
+    if training.save_to is not None:
+        save_flow(predictor, card, weights_dir(fold, training.save_to))
+    return predictor
 
 
 def predictor_factory(
