@@ -254,3 +254,47 @@ def test_goals_compare_with_cvm_on_the_same_windows() -> None:
     assert (relative.folds['ETH'].ade, relative.folds['ETH'].fde) == pytest.approx((0.8, 0.95))
     assert (relative.average.ade, relative.average.fde) == pytest.approx((0.8, 0.9))
     assert relative.vs_cvm_met and relative.best_of_n_met is False  # best FDE 0.6 > 0.55
+
+
+def test_a_fold_flow_head_trains_on_the_folds_shipped_gat_and_its_card_pins_the_fold_command(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """The wiring of ``--model gat_flow --train``: the fold's windows (history 7, 12 steps of 0.4 s) and the
+    fold's shipped GAT as the frozen encoder go to ``flow.train_flow``; the card gets the fold, its files, the
+    data fingerprint and the command pinned to the steps run, and is saved under the fold's directory."""
+    import json
+
+    import torch
+
+    from dynoslam_predictor import flow
+    from dynoslam_predictor.provenance import files_sha256, weights_sha256
+
+    seen: dict = {}
+
+    def fake_train(train, val, seed, encoder_card, encoder_state, config, flow_config, progress):
+        seen.update(train=train, val=val, seed=seed, card=encoder_card, state=encoder_state, config=config,
+                    flow=flow_config)
+        return 'predictor', {'data': {}, 'provenance': {}, 'log': {'steps': 750}}
+
+    monkeypatch.setattr(flow, 'train_flow', fake_train)
+    monkeypatch.setattr(flow, 'save_flow', lambda predictor, card, directory: seen.update(saved=(card, directory)))
+    for name in (*FOLDS['ZARA1'].train, *FOLDS['ZARA1'].val):
+        (tmp_path / 'data' / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / 'data' / name).write_text('0 1 0 0\n')
+    command = ('ethucy', '--model', 'gat_flow', '--train', '--folds', '{fold}', '--minutes', '7.0')
+    training = FoldTraining(minutes=7.0, eval_every=250, save_to=tmp_path / 'out', command=command,
+                            data_dir=tmp_path / 'data')
+    assert ethucy.train_fold('gat_flow', 'ZARA1', [SCENE], [SCENE], 5, training) == 'predictor'
+    shipped = ethucy.weights_dir('ZARA1')
+    assert seen['card'] == json.loads((shipped / 'gat.json').read_text())
+    assert weights_sha256(seen['state']) == weights_sha256(torch.load(shipped / 'gat.pt', weights_only=True))
+    assert (seen['train'].history, seen['train'].horizon, seen['train'].dt) == (7, 12, 0.4)
+    assert seen['flow'].horizon == 12 and seen['config'].metric_times == pytest.approx((2.4, 4.8))
+    assert (seen['config'].max_minutes, seen['config'].eval_every, seen['seed']) == (7.0, 250, 5)
+    card, directory = seen['saved']
+    assert directory == tmp_path / 'out' / 'ethucy_zara1'
+    assert card['data']['fold'] == 'ZARA1' and card['data']['encoder'] == 'ethucy_zara1/gat.json'
+    assert card['provenance']['reproduce'][card['provenance']['reproduce'].index('--max-steps') + 1] == '750'
+    assert 'off' in card['provenance']['reproduce'] and 'ZARA1' in card['provenance']['command']
+    files = [tmp_path / 'data' / name for name in (*FOLDS['ZARA1'].train, *FOLDS['ZARA1'].val)]
+    assert card['provenance']['data_sha256'] == files_sha256(files, tmp_path / 'data')

@@ -55,7 +55,7 @@ class Section(enum.StrEnum):
 
 SECTIONS = tuple(Section)
 TABLE_METHODS = tuple(Method)
-ETHUCY_MODELS = (Method.CVM, Method.MLP, Method.GAT, Method.GAT_STOCHASTIC)
+ETHUCY_MODELS = (Method.CVM, Method.MLP, Method.GAT, Method.GAT_STOCHASTIC, Method.GAT_FLOW)
 COST_CROWDS = (5, 15, 30)
 
 
@@ -334,7 +334,7 @@ def ethucy_runs(times: dict[str, float]) -> dict[Method, EthUcyRun]:
 
     runs = {}
     for model in ETHUCY_MODELS:
-        samples = 20 if model is Method.GAT_STOCHASTIC else 0
+        samples = 20 if model in (Method.GAT_STOCHASTIC, Method.GAT_FLOW) else 0
         try:
             factory = ethucy.predictor_factory(model.value, train=False)
             evaluate = partial(ethucy.evaluate, factory, num_samples=samples)
