@@ -332,6 +332,31 @@ class FoldTraining:
     data_dir: Path | None = None  # for the fingerprint of the files read (default: ``default_data_dir()``)
 
 
+def _with_fold_steps(config, training: FoldTraining, fold: str, model: str, scenes: int):
+    """A training config (the mean's or the flow's) with the fold run's step limits, announced on stderr."""
+    if training.max_steps is not None:
+        config = replace(config, max_steps=training.max_steps)
+    if training.eval_every is not None:
+        config = replace(config, eval_every=training.eval_every)
+    budget = 'no time budget' if training.minutes is None else f'at most {training.minutes} min'
+    print(f'[ethucy] fold {fold}: training {model} on {scenes} scenes, {budget}', file=sys.stderr)
+    return config
+
+
+def _describe_fold(card: dict, fold: str, stem: str, training: FoldTraining) -> None:
+    """The fold, its files and their fingerprint, and (with the run's command) the command pinned to the steps run."""
+    from dynoslam_predictor.provenance import commands, files_sha256
+
+    spec = FOLDS[fold]
+    card['data'] |= {'fold': fold, 'train_files': list(spec.train), 'val_files': list(spec.val)}
+    root = training.data_dir or default_data_dir()
+    card['provenance']['data_sha256'] = files_sha256([root / name for name in (*spec.train, *spec.val)], root)
+    if training.command is not None:
+        argv = [fold if part == '{fold}' else part for part in training.command]
+        output = f'{weights_dir(fold, Path()).as_posix()}/{stem}.json'
+        card['provenance'] |= commands(argv, card['log']['steps'], '--minutes', output)
+
+
 def train_fold(
     model: str, fold: str, train: list[Trajectories], val: list[Trajectories], seed: int, training: FoldTraining
 ) -> Predictor:
@@ -341,7 +366,6 @@ def train_fold(
     (``training.train``) then also holds the fold's command, pinned to the steps run, and the data fingerprint.
     """
     from dynoslam_predictor.models import predictor_from_state
-    from dynoslam_predictor.provenance import commands, files_sha256
     from dynoslam_predictor.training import TrainingConfig, save
     from dynoslam_predictor.training import train as fit
 
@@ -355,23 +379,11 @@ def train_fold(
         noise_steps=training.noise_steps,
         rotation_augmentation=training.rotation_augmentation,
     )
-    if training.max_steps is not None:
-        config = replace(config, max_steps=training.max_steps)
-    if training.eval_every is not None:
-        config = replace(config, eval_every=training.eval_every)
-    budget = 'no time budget' if training.minutes is None else f'at most {training.minutes} min'
-    print(f'[ethucy] fold {fold}: training {model} on {len(train)} scenes, {budget}', file=sys.stderr)
+    config = _with_fold_steps(config, training, fold, model, len(train))
     stem = ModelName.parse(model).network
     predictor, card = fit(stem, train, val, seed, config)
     if training.save_to is not None:
-        spec = FOLDS[fold]
-        card['data'] |= {'fold': fold, 'train_files': list(spec.train), 'val_files': list(spec.val)}
-        root = training.data_dir or default_data_dir()
-        card['provenance']['data_sha256'] = files_sha256([root / name for name in (*spec.train, *spec.val)], root)
-        if training.command is not None:
-            argv = [fold if part == '{fold}' else part for part in training.command]
-            output = f'{weights_dir(fold, Path()).as_posix()}/{stem}.json'
-            card['provenance'] |= commands(argv, card['log']['steps'], '--minutes', output)
+        _describe_fold(card, fold, stem, training)
         save(predictor, card, weights_dir(fold, training.save_to), stem)
     return predictor_from_state(card, predictor.net.state_dict(), stochastic=ModelName.parse(model).stochastic)
 
@@ -386,31 +398,18 @@ def _train_flow_fold(
 
     from dynoslam_predictor.evaluation import Windows
     from dynoslam_predictor.flow import FlowConfig, FlowTrainingConfig, save_flow, train_flow
-    from dynoslam_predictor.provenance import commands, files_sha256
 
     encoder_dir = weights_dir(fold)
     encoder_card = json.loads((encoder_dir / 'gat.json').read_text())
     encoder_state = torch.load(encoder_dir / 'gat.pt', weights_only=True)
     history = encoder_card['network']['features']['history']
     config = FlowTrainingConfig(max_minutes=training.minutes, metric_times=(DT * PREDICTED / 2, DT * PREDICTED))
-    if training.max_steps is not None:
-        config = replace(config, max_steps=training.max_steps)
-    if training.eval_every is not None:
-        config = replace(config, eval_every=training.eval_every)
-    budget = 'no time budget' if training.minutes is None else f'at most {training.minutes} min'
-    print(f'[ethucy] fold {fold}: training gat_flow on {len(train)} scenes, {budget}', file=sys.stderr)
+    config = _with_fold_steps(config, training, fold, 'gat_flow', len(train))
     predictor, card = train_flow(Windows(train, history, PREDICTED), Windows(val, history, PREDICTED), seed,
                                  encoder_card, encoder_state, config, FlowConfig(horizon=PREDICTED), progress=False)
-    spec = FOLDS[fold]
-    card['data'] |= {'fold': fold, 'train_files': list(spec.train), 'val_files': list(spec.val),
-                     'encoder': f'{weights_dir(fold, Path()).as_posix()}/gat.json'}
-    root = training.data_dir or default_data_dir()
-    card['provenance']['data_sha256'] = files_sha256([root / name for name in (*spec.train, *spec.val)], root)
-    if training.command is not None:
-        argv = [fold if part == '{fold}' else part for part in training.command]
-        output = f'{weights_dir(fold, Path()).as_posix()}/gat_flow.json'
-        card['provenance'] |= commands(argv, card['log']['steps'], '--minutes', output)
     if training.save_to is not None:
+        _describe_fold(card, fold, ModelName.GAT_FLOW.network, training)
+        card['data']['encoder'] = f'{weights_dir(fold, Path()).as_posix()}/gat.json'
         save_flow(predictor, card, weights_dir(fold, training.save_to))
     return predictor
 
