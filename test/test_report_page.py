@@ -197,9 +197,15 @@ def test_headline_says_yes_or_no_and_quotes_the_paper() -> None:
                       f'(paper {paper.lm_rmse:.3f} m).')
     assert '0.70 × CVM (goal ≤ 0.75 × CVM: yes)' in met[1] and '(ideal 86.5 ± 3 %: yes)' in met[1]
     assert '0.90 × CVM (goal ≤ 0.75 × CVM: no)' in missed[1] and '(ideal 86.5 ± 3 %: no)' in missed[1]
-    assert met[2].startswith('- Closed loop, circle crossing (radius 4 m), 20 pedestrians ignoring the robot')
-    assert met[2].endswith('closed-loop goals met: 4 of 4.') and missed[2].endswith('closed-loop goals met: 0 of 4.')
-    assert '(goal ≤ 10 ms: yes)' in met[3] and '(goal ≤ 10 ms: no)' in missed[3]
+    assert met[2] == ('- ETH/UCY, leave one scene out: deterministic GAT ADE 0.80 × CVM (goal ≤ 0.9 ×: yes); '
+                      'stochastic GAT best of 20 0.250 / 0.500 m (goal ≤ 0.3 / 0.55 m: yes).')
+    assert 'ADE 0.95 × CVM (goal ≤ 0.9 ×: no)' in missed[2] and '0.350 / 0.600 m (goal ≤ 0.3 / 0.55 m: no)' in missed[2]
+    flow = replace(results(True), ethucy={**ethucy(0.8, (0.25, 0.5)), Method.GAT_FLOW: ethucy(0.8, (0.27, 0.52))[
+        Method.GAT_STOCHASTIC]})
+    assert headline(flow)[2].endswith('(goal ≤ 0.3 / 0.55 m: yes), flow-matching GAT 0.270 / 0.520 m.')
+    assert met[3].startswith('- Closed loop, circle crossing (radius 4 m), 20 pedestrians ignoring the robot')
+    assert met[3].endswith('closed-loop goals met: 4 of 4.') and missed[3].endswith('closed-loop goals met: 0 of 4.')
+    assert '(goal ≤ 10 ms: yes)' in met[4] and '(goal ≤ 10 ms: no)' in missed[4]
 
 
 def test_discussion_computes_its_verdicts() -> None:

@@ -723,6 +723,23 @@ def _input_options(settings: ReportSettings) -> str:
     return ''.join(f' {part}' for part in parts)
 
 
+def _ethucy_headline(results: ReportResults) -> str | None:
+    """ETH/UCY in one line: the deterministic GAT against CVM, the sampling models' best of 20, with verdicts."""
+    runs = results.ethucy or {}
+    gat, stochastic, cvm_run, flow = (runs.get(m) for m in (Method.GAT, Method.GAT_STOCHASTIC, Method.CVM,
+                                                              Method.GAT_FLOW))
+    if not (gat and gat.result and cvm_run and cvm_run.result and stochastic and stochastic.result):
+        return None
+    goals, ratio, best = GOALS.ethucy, gat.result.average.ade / cvm_run.result.average.ade, stochastic.result.average
+    best_met = best.best_ade <= goals.best_ade and best.best_fde <= goals.best_fde
+    text = (f'- ETH/UCY, leave one scene out: deterministic GAT ADE {ratio:.2f} × CVM (goal ≤ {goals.ade_vs_cvm} ×: '
+            f'{"yes" if ratio <= goals.ade_vs_cvm else "no"}); stochastic GAT best of 20 {best.best_ade:.3f} / '
+            f'{best.best_fde:.3f} m (goal ≤ {goals.best_ade} / {goals.best_fde} m: {"yes" if best_met else "no"})')
+    if flow and flow.result and flow.result.average.best_ade is not None:
+        text += f', flow-matching GAT {flow.result.average.best_ade:.3f} / {flow.result.average.best_fde:.3f} m'
+    return text + '.'
+
+
 def headline(results: ReportResults) -> list[str]:
     """The few numbers README shows, with the verdicts of the goals they decide."""
     lines = []
@@ -752,6 +769,7 @@ def headline(results: ReportResults) -> list[str]:
 
         line = forecast_headline(results.forecasts)
         lines += [] if line is None else [line]
+    lines += [] if (line := _ethucy_headline(results)) is None else [line]
     table = closed_loop_table(results, 'slam', GOAL_CROWD)
     checks = closed_loop_goals(results)
     if table is not None and checks:
