@@ -108,3 +108,17 @@ def test_a_page_names_the_arguments_main_ran_and_only_while_it_runs(tmp_path, mo
     assert main(argv) == 0
     assert f'Written by `dynoslam {" ".join(argv)}`' in page.read_text()  # not pytest's command line
     assert invocation() == ['-q']  # after main: the process's own arguments again
+
+
+def test_the_backend_waits_for_every_reader_of_its_outputs_before_its_first_estimate() -> None:
+    """The recorders, the predictor and the planner (its CVM fallback reads slam/pedestrians): without the planner
+    in the count, the backend could start on the recorder and the planner before it had matched the predictor."""
+    from argparse import Namespace
+
+    from dynoslam_tools.cli import _backend_readers
+
+    graph = Namespace(no_predictor=False, no_planner=False)
+    assert _backend_readers(graph, {}, 1) == 3 and _backend_readers(graph, {}, 0) == 2
+    assert _backend_readers(graph, {'mpc_planner': {'cvm_fallback': False}}, 1) == 2  # reads slam/robot_pose only
+    assert _backend_readers(Namespace(no_predictor=False, no_planner=True), {}, 1) == 2
+    assert _backend_readers(Namespace(no_predictor=True, no_planner=False), {}, 1) == 1  # its markers: recorder only

@@ -170,6 +170,22 @@ def _nodes(args: argparse.Namespace) -> list[str]:
         [] if args.no_planner else ['mpc_planner'])
 
 
+def _backend_readers(args: argparse.Namespace, overrides: dict[str, dict[str, object]], recorders: int) -> int:
+    """Subscribers the backend waits for on each of its outputs before its first estimate: the recorders, the
+    predictor (both outputs) and the planner when its CVM fallback reads slam/pedestrians too (it always reads
+    slam/robot_pose). Not counting the planner let the backend start on the recorder and the planner alone, before
+    it had matched the predictor, whose readiness only says the predictor sees the backend (discovery is not
+    symmetric): a CVM predictor, ready in 0.2 s once it stopped importing torch, then missed the first three
+    estimates (test_end_to_end, fresh clone, Dec 24). Without the predictor the backend publishes the forecasts,
+    whose markers only a recorder reads: the recorders alone then."""
+    from dynoslam_common.parameters import load_defaults
+
+    if args.no_predictor:
+        return recorders
+    planner = load_defaults('dynoslam_planner', 'mpc_planner') | overrides.get('mpc_planner', {})
+    return recorders + 1 + int(not args.no_planner and bool(planner['cvm_fallback']))
+
+
 def _graph_specs(
     args: argparse.Namespace, overrides: dict[str, dict[str, object]], sim: dict[str, object], recorders: int
 ) -> list[Any]:
@@ -183,7 +199,7 @@ def _graph_specs(
     scenario = generate_scenario(int(sim['seed']), num_pedestrians=count if count >= 0 else None)
     slam_parameters: dict[str, object] = {
         'initial_pose': [float(v) for v in scenario.robot_start],  # the map frame is the simulator's
-        'publish_after_subscribers': recorders + int(not args.no_predictor),  # the predictor reads both outputs
+        'publish_after_subscribers': _backend_readers(args, overrides, recorders),
         'publish_timeout': args.ready_timeout,  # the subscribers are there before the clock starts, never sooner
         'publish_predictions': args.no_predictor,  # else motion_predictor publishes the forecasts
         'association': args.association,  # the sensor's ids, or the backend's own association
