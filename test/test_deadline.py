@@ -74,3 +74,15 @@ def test_warm_up_leaves_the_seeds_of_the_real_forecasts() -> None:
     cold = ForecastService(load_predictor('gat_stochastic'), ServiceConfig(horizon=5, num_samples=8))
     for a, b in zip(warmed.forecast([0, 1, 2], history)[1], cold.forecast([0, 1, 2], history)[1], strict=True):
         np.testing.assert_array_equal(a.covariances, b.covariances)
+
+
+def test_a_late_estimate_is_skipped_only_when_it_waited_behind_the_nodes_own_work() -> None:
+    from dynoslam_predictor.deadline import skip_stale
+
+    busy_until = 1_000_000_000  # [ns, wall] the previous estimate callback ended here
+    queued, arrived_idle = busy_until - 50_000_000, busy_until + 50_000_000  # published before / after that
+    assert skip_stale(0.3, 0.15, queued, busy_until)  # late and queued: a newer estimate is waiting
+    assert not skip_stale(0.3, 0.15, arrived_idle, busy_until)  # late upstream: the next is as late, forecast it
+    assert not skip_stale(0.1, 0.15, queued, busy_until)  # queued but within the bound
+    assert not skip_stale(5.0, 0.0, queued, busy_until)  # 0: every estimate is forecast
+    assert not skip_stale(0.3, 0.15, queued, 0)  # the first estimate of all

@@ -144,7 +144,8 @@ def test_predict_service_answers_and_rejects_bad_requests(predictor_graph, spin_
 
 
 def test_a_lagging_node_extends_the_histories_without_forecasting(ros_context, spin_until) -> None:
-    """Stamps far behind the node clock (a slow model): no forecast is published, the histories still grow."""
+    """Stamps far behind the node clock, all published before the node handles the first: the first is forecast
+    (it found the node idle), the two that waited behind it only extend the histories (``deadline.skip_stale``)."""
     node = MotionPredictorNode(context=ros_context, parameter_overrides=[Parameter('model', value='cvm')])
     probe = Node('probe', context=ros_context)
     received: list[PredictionArray] = []
@@ -155,8 +156,11 @@ def test_a_lagging_node_extends_the_histories_without_forecasting(ros_context, s
     )
     for step in range(3):
         publisher.publish(pedestrians_message(step, 1))
-    assert spin_until([], lambda: node.buffer.time_ns == 2 * DT_NS)
-    assert [float(p[0]) for p in node.buffer.tracks[1]] == pytest.approx([0.1, 0.2]) and received == []
+    assert spin_until([node, probe], lambda: node.buffer.time_ns == 2 * DT_NS)
+    assert [float(p[0]) for p in node.buffer.tracks[1]] == pytest.approx([0.1, 0.2])
+    publisher.publish(pedestrians_message(3, 1))  # found idle, forecast; in order after any of the first three
+    assert spin_until([node, probe], lambda: len(received) == 2)
+    assert [from_stamp(m.header.stamp) for m in received] == [0, 3 * DT_NS]
     node.destroy_node()
     probe.destroy_node()
 

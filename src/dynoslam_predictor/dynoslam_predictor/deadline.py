@@ -103,3 +103,18 @@ class SamplePolicy:
             if self.predicted(samples) <= budget:
                 return samples
         return 0
+
+
+def skip_stale(lag_s: float, max_lag_s: float, published_ns: int, busy_until_ns: int) -> bool:
+    """Whether an estimate only extends the histories instead of being forecast.
+
+    Skipped: an estimate more than ``max_lag_s`` behind (``lag_s``: behind the node clock or since its
+    publication, whichever is more) that was published before the node's previous estimate callback ended
+    (``busy_until_ns``, wall): it waited behind this node's own work, and a newer estimate is queued or due, so
+    forecasting it would only delay that one (a burst held back at start-up drains with one forecast). Forecast:
+    a late estimate that arrived while the node was idle, the backend or the transport being behind, for the
+    next one will be as late; skipping it would leave the planner without forecasts at all (Dec 24: the old rule
+    skipped every estimate while the backend lagged the clock by more than ``max_lag_s``). ``max_lag_s`` 0 or
+    less: every estimate is forecast.
+    """
+    return 0.0 < max_lag_s < lag_s and published_ns < busy_until_ns

@@ -3,10 +3,12 @@
 * Subscribes ``slam/pedestrians`` (and ``slam/robot_pose``, the robot as a neighbour); after each message it
   publishes ``predictions`` (``model`` set to the model that made them) and ``predictions/markers``, held
   back at start-up until each has ``publish_after_subscribers`` subscribers (a recorder), as the backend's.
-  A message more than ``max_forecast_lag`` behind the node clock, or that long after its publication, only
-  extends the histories: a slow model skips stale states instead of queueing behind them (0 forecasts every
-  message). The default, 0.15 s, is past the deadline and past the next estimate's due time (10 Hz): a
-  forecast of this one would only delay that one (a burst of estimates held back at start-up drains so).
+  A message more than ``max_forecast_lag`` behind the node clock, or that long after its publication, that
+  waited behind this node's previous callback only extends the histories: a slow model skips stale states
+  instead of queueing behind them (0 forecasts every message); one late through no fault of this node is
+  forecast (``deadline.skip_stale``). The default, 0.15 s, is past the deadline and past the next estimate's
+  due time (10 Hz): a forecast of this one would only delay that one (a burst of estimates held back at
+  start-up drains so).
 * Deadline: each forecast should be out within ``forecast_deadline`` of its estimate's publication. A
   stochastic model gets as many of its ``num_samples`` as the measured handling times allow, down to
   ``min_samples``, then the mean-only forecast (:mod:`dynoslam_predictor.deadline`); degraded forecasts are
@@ -50,7 +52,7 @@ from dynoslam_common.ros_time import from_stamp
 from dynoslam_common.throttle import CauseThrottle, cause_of
 from dynoslam_msgs.msg import AgentStateArray, PredictionArray
 from dynoslam_msgs.srv import Predict
-from dynoslam_predictor.deadline import DeadlineConfig, SamplePolicy
+from dynoslam_predictor.deadline import DeadlineConfig, SamplePolicy, skip_stale
 from dynoslam_predictor.histories import HistoryBuffer, history_length
 from dynoslam_predictor.interface import History
 from dynoslam_predictor.service import ForecastService, ServiceConfig, make_predictor, use_torch_threads
@@ -106,6 +108,7 @@ class MotionPredictorNode(Node):
         self.degraded: list[int] = []  # sample counts of the degraded forecasts since the last log
         self.degrade_log_ns = 0
         self.markers_ns = 0  # [ns, monotonic] when markers were last built
+        self.busy_until_ns = 0  # [ns, wall] when the last estimate callback ended (``deadline.skip_stale``)
         warm_up = self.core.warm_up(WARM_UP_PEDESTRIANS, self.buffer.length, p['dt'], self.policy.config.ladder)
         for samples, seconds in warm_up:  # the first forecasts are degraded already if the machine is slow
             self.policy.record(samples, seconds)
@@ -152,6 +155,12 @@ class MotionPredictorNode(Node):
             del self.robot_poses[min(self.robot_poses)]
 
     def on_pedestrians(self, message: AgentStateArray, info: Any) -> None:
+        try:
+            self.handle_pedestrians(message, info)
+        finally:
+            self.busy_until_ns = time.time_ns()  # an estimate published before this waited behind this callback
+
+    def handle_pedestrians(self, message: AgentStateArray, info: Any) -> None:
         started = time.perf_counter()
         age = max(time.time_ns() - info['source_timestamp'], 0) * 1e-9  # [s wall] since the backend published it
         stamp = from_stamp(message.header.stamp)
@@ -162,7 +171,7 @@ class MotionPredictorNode(Node):
         if not accepted:
             return
         lag = max((self.get_clock().now().nanoseconds - stamp) * 1e-9, age)  # the clock may not have come yet
-        if 0.0 < self.params['max_forecast_lag'] < lag:  # behind: keep the history, forecast a newer state
+        if skip_stale(lag, self.params['max_forecast_lag'], info['source_timestamp'], self.busy_until_ns):
             self.warn(f'{lag:.2f} s behind the estimates: skipping the forecast of {stamp * 1e-9:.3f} s')
             return
         ids, history = self.buffer.history(self.params['dt'])
