@@ -111,10 +111,10 @@ def test_the_page_computes_its_verdicts_from_the_held_out_means() -> None:
     scores = [ethucy_sampling.SamplingScore(c, f, {'ETH': (0.2 + c / 10, 0.4)}, {'ETH': 1.0})
               for c in (0.0, 1.0) for f in (1.0,)]
     tuning = ethucy_sampling.SamplingTuning('gat_stochastic', 20, 0, scores)
-    test = {'trained': {'ETH': (0.32, 0.54, 1.2)}, 'chosen': {'ETH': (0.31, 0.50, 1.3)}}
-    means = {name: folds['ETH'] for name, folds in test.items()}
-    met = {'best_ade': means['chosen'][0] <= GOALS.best_ade, 'best_fde': means['chosen'][1] <= GOALS.best_fde}
-    page = _page(tuning, test, means, met, GOALS)
+    test = {'trained': ethucy_sampling.SamplingScore(0.0, 1.0, {'ETH': (0.32, 0.54)}, {'ETH': 1.2}),
+            'chosen': ethucy_sampling.SamplingScore(0.0, 1.0, {'ETH': (0.31, 0.50)}, {'ETH': 1.3})}
+    met = {'best_ade': test['chosen'].best_ade <= GOALS.best_ade, 'best_fde': test['chosen'].best_fde <= GOALS.best_fde}
+    page = _page(tuning, test, met, GOALS)
     assert '**0.200 / 0.400 (1.00)**' in page  # the chosen grid point: correlation 0
     assert '| 0.310 / 0.500 | 1.30 |' in page
     assert 'best-of-20 ADE ≤ 0.3 m: 0.310 → **not met**' in page

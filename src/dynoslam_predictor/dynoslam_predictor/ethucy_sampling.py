@@ -40,7 +40,7 @@ TRAINED = (0.0, 1.0)
 
 @dataclass(frozen=True)
 class SamplingScore:
-    """Validation best-of-N of one sampling, per fold and its mean over the folds [m]."""
+    """Best-of-N of one sampling on some scenes of every fold, per fold and its mean over the folds [m]."""
 
     correlation: float
     scale_factor: float
@@ -101,6 +101,34 @@ def with_sampling(predictor: LearnedPredictor, trained_scale: float, correlation
     predictor.noise_correlation = correlation
 
 
+def score_samplings(
+    model: str,
+    points: Sequence[tuple[float, float]],
+    folds: Sequence[str] = tuple(FOLDS),
+    part: str = 'val',
+    data_dir: Path | None = None,
+    samples: int = 20,
+    seed: int = 0,
+    root: Path | None = None,
+) -> list[SamplingScore]:
+    """Best-of-``samples`` and NLL of every (correlation, factor) of ``points`` on each fold's ``part`` scenes
+    ('val' or 'test'; shipped weights under ``root``, default the package's), in the order of ``points``."""
+    if not ModelName.parse(model).stochastic:
+        raise ValueError(f'{model} does not sample')
+    best: dict[tuple[float, float], dict[str, tuple[float, float]]] = {point: {} for point in points}
+    nll: dict[tuple[float, float], dict[str, float]] = {point: {} for point in points}
+    for fold in folds:
+        predictor = load_predictor(model, weights_dir(fold, root), dt=DT)
+        trained = trained_noise_scale(model, fold, root)
+        scenes = load_files(FOLDS[fold].val if part == 'val' else FOLDS[fold].test, data_dir)
+        for point in points:
+            with_sampling(predictor, trained, *point)
+            metrics = evaluate_scenes(scenes, predictor, samples, seed)
+            best[point][fold] = (metrics.best_ade, metrics.best_fde)
+            nll[point][fold] = math.inf if metrics.calibration is None else metrics.calibration.nll
+    return [SamplingScore(*point, best[point], nll[point]) for point in points]
+
+
 def tune(
     model: str = 'gat_stochastic',
     folds: Sequence[str] = tuple(FOLDS),
@@ -113,25 +141,11 @@ def tune(
 ) -> SamplingTuning:
     """Best-of-``samples`` of every (correlation, factor) on each fold's validation scenes (shipped weights under
     ``root``, default the package's)."""
-    if not ModelName.parse(model).stochastic:
-        raise ValueError(f'{model} does not sample')
     if TRAINED[0] not in correlations or TRAINED[1] not in factors:
         raise ValueError(f'the grid must hold the trained sampling {TRAINED}: it bounds the NLL')
-    per_fold: dict[tuple[float, float], dict[str, tuple[float, float]]] = {}
-    nll: dict[tuple[float, float], dict[str, float]] = {}
-    for fold in folds:
-        predictor = load_predictor(model, weights_dir(fold, root), dt=DT)
-        trained = trained_noise_scale(model, fold, root)
-        scenes = load_files(FOLDS[fold].val, data_dir)
-        for correlation in correlations:
-            for factor in factors:
-                with_sampling(predictor, trained, correlation, factor)
-                metrics = evaluate_scenes(scenes, predictor, samples, seed)
-                per_fold.setdefault((correlation, factor), {})[fold] = (metrics.best_ade, metrics.best_fde)
-                calibration = metrics.calibration
-                nll.setdefault((correlation, factor), {})[fold] = math.inf if calibration is None else calibration.nll
-    scores = [SamplingScore(c, f, folds_scores, nll[(c, f)]) for (c, f), folds_scores in per_fold.items()]
-    return SamplingTuning(model, samples, seed, scores)
+    grid = [(correlation, factor) for correlation in correlations for factor in factors]
+    return SamplingTuning(model, samples, seed, score_samplings(model, grid, folds, 'val', data_dir, samples, seed,
+                                                                root))
 
 
 def save(tuning: SamplingTuning, provenance: dict, root: Path | None = None) -> list[Path]:

@@ -5,13 +5,11 @@ store it in the fold cards, and score the choice against the trained sampling on
 from __future__ import annotations
 
 import argparse
-import math
-import shlex
 import sys
 from pathlib import Path
 from typing import Any
 
-from dynoslam_tools.arguments import invocation, positive_int
+from dynoslam_tools.arguments import invocation, page_command, positive_int
 
 HELP = 'choose the ETH/UCY stochastic GAT sampling on the validation scenes (best of N), store it, score it'
 
@@ -30,18 +28,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--json', action='store_true')
 
 
-def _command() -> str:
-    words = invocation()
-    return 'dynoslam ' + ' '.join(shlex.quote(w) for w in words) if words else 'dynoslam ethucy-sampling'
-
-
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Tune on validation, (with --save) store, then score the trained and the chosen sampling on the test scenes."""
     import torch
 
     from dynoslam_predictor import ethucy_sampling
-    from dynoslam_predictor.ethucy import DT, FOLDS, GOALS, default_data_dir, evaluate_scenes, load_files, weights_dir
-    from dynoslam_predictor.models import load_predictor
+    from dynoslam_predictor.ethucy import GOALS, default_data_dir, weights_dir
     from dynoslam_predictor.provenance import git_state, outputs_of
 
     torch.set_num_threads(1)
@@ -51,34 +43,25 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     tuning = ethucy_sampling.tune(args.model, args.folds, data_dir, args.samples, args.seed)
     chosen = tuning.chosen
     if args.save:
-        provenance = {'command': _command(), 'commit': git.commit, 'dirty': git.dirty}
+        provenance = {'command': page_command(invocation()), 'commit': git.commit, 'dirty': git.dirty}
         for path in ethucy_sampling.save(tuning, provenance):
             print(f'[ethucy-sampling] wrote {path}', file=sys.stderr)
     print('[ethucy-sampling] test scenes: trained and chosen sampling', file=sys.stderr, flush=True)
-    test: dict[str, dict[str, tuple[float, float]]] = {'trained': {}, 'chosen': {}}
-    for fold in args.folds:
-        predictor = load_predictor(args.model, weights_dir(fold), dt=DT)
-        trained = ethucy_sampling.trained_noise_scale(args.model, fold)
-        scenes = load_files(FOLDS[fold].test, data_dir)
-        for name, (correlation, factor) in (('trained', (0.0, 1.0)), ('chosen', (chosen.correlation,
-                                                                                 chosen.scale_factor))):
-            ethucy_sampling.with_sampling(predictor, trained, correlation, factor)
-            metrics = evaluate_scenes(scenes, predictor, args.samples, args.seed)
-            nll = math.inf if metrics.calibration is None else metrics.calibration.nll
-            test[name][fold] = (metrics.best_ade, metrics.best_fde, nll)
-    means = {name: tuple(sum(v[i] for v in per_fold.values()) / len(per_fold) for i in (0, 1, 2))
-             for name, per_fold in test.items()}
-    met = {'best_ade': means['chosen'][0] <= GOALS.best_ade, 'best_fde': means['chosen'][1] <= GOALS.best_fde}
+    trained, chosen_test = ethucy_sampling.score_samplings(
+        args.model, [ethucy_sampling.TRAINED, (chosen.correlation, chosen.scale_factor)], args.folds, 'test',
+        data_dir, args.samples, args.seed)
+    test = {'trained': trained, 'chosen': chosen_test}
+    met = {'best_ade': chosen_test.best_ade <= GOALS.best_ade, 'best_fde': chosen_test.best_fde <= GOALS.best_fde}
     result = {
         'model': args.model, 'samples': args.samples, 'seed': args.seed, 'folds': list(args.folds),
         'chosen': {'correlation': chosen.correlation, 'scale_factor': chosen.scale_factor,
-                   'validation': [chosen.best_ade, chosen.best_fde, chosen.mean_nll]},
-        'trained_validation': [tuning.trained.best_ade, tuning.trained.best_fde, tuning.trained.mean_nll],
-        'test': {name: {'mean': list(means[name]), 'folds': {f: list(v) for f, v in folds.items()}}
-                 for name, folds in test.items()},
+                   'validation': _figures(chosen)},
+        'trained_validation': _figures(tuning.trained),
+        'test': {name: {'mean': _figures(score), 'folds': {f: [*score.folds[f], score.nll[f]] for f in score.folds}}
+                 for name, score in test.items()},
         'met': met, 'saved': args.save,
     }
-    page = _page(tuning, test, means, met, GOALS)
+    page = _page(tuning, test, met, GOALS)
     if args.page is not None:
         args.page.parent.mkdir(parents=True, exist_ok=True)
         args.page.write_text(page)
@@ -86,8 +69,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
-def _page(tuning, test: dict, means: dict, met: dict, goals) -> str:
-    """The grid on the validation scenes, the choice, and both samplings on the held-out scenes."""
+def _figures(score) -> list[float]:
+    """Mean best-of-N ADE, FDE [m] and NLL [nats] over the folds."""
+    return [score.best_ade, score.best_fde, score.mean_nll]
+
+
+def _page(tuning, test: dict, met: dict, goals) -> str:
+    """The grid on the validation scenes, the choice, and both samplings (``SamplingScore``) on the held-out
+    scenes."""
     factors = sorted({s.scale_factor for s in tuning.scores})
     correlations = sorted({s.correlation for s in tuning.scores})
     chosen = tuning.chosen
@@ -100,21 +89,23 @@ def _page(tuning, test: dict, means: dict, met: dict, goals) -> str:
             text = f'{score.best_ade:.3f} / {score.best_fde:.3f} ({score.mean_nll:.2f})'
             cells.append(f'**{text}**' if score is chosen else text)
         grid.append(f'| {correlation:g} | ' + ' | '.join(cells) + ' |')
-    folds = list(test['trained'])
+    folds = list(test['trained'].folds)
     rows = ['| sampling | ' + ' | '.join(folds) + ' | mean | mean NLL [nats] |',
             '|---|' + '---|' * (len(folds) + 2)]
     for name, label in (('trained', 'trained (independent steps, trained noise scale)'),
                         ('chosen', f'chosen (correlation {chosen.correlation:g}, '
                                    f'{chosen.scale_factor:g} x the noise scale)')):
-        cells = [f'{test[name][f][0]:.3f} / {test[name][f][1]:.3f}' for f in folds]
+        score = test[name]
+        cells = [f'{score.folds[f][0]:.3f} / {score.folds[f][1]:.3f}' for f in folds]
         rows.append(f'| {label} | ' + ' | '.join(cells)
-                    + f' | {means[name][0]:.3f} / {means[name][1]:.3f} | {means[name][2]:.2f} |')
+                    + f' | {score.best_ade:.3f} / {score.best_fde:.3f} | {score.mean_nll:.2f} |')
     verdict = {True: 'met', False: 'not met'}
     lines = [
         f'# Sampling of the ETH/UCY `{tuning.model}` (best of {tuning.samples}), chosen on the validation scenes',
         '',
-        f'Written by `{_command()}`; do not edit by hand. Shipped per-fold weights; the window at step t samples with '
-        f'seed {tuning.seed} + t. The means are the noise-free rollout and do not depend on the sampling.',
+        f'Written by `{page_command(invocation())}`; do not edit by hand. Shipped per-fold weights; the window at '
+        f'step t samples with seed {tuning.seed} + t. The means are the noise-free rollout and do not depend on '
+        'the sampling.',
         '',
         'Each rollout\'s noise is an AR(1) sequence over the steps with the given correlation (0: independent '
         'steps, as trained; 1: one draw held for the whole rollout) at the given factor times the fold card\'s '
@@ -134,9 +125,9 @@ def _page(tuning, test: dict, means: dict, met: dict, goals) -> str:
         '',
         '## Goals (chosen sampling, held-out scenes, mean over the folds)',
         '',
-        f'- best-of-{tuning.samples} ADE ≤ {goals.best_ade:g} m: {means["chosen"][0]:.3f} → '
+        f'- best-of-{tuning.samples} ADE ≤ {goals.best_ade:g} m: {test["chosen"].best_ade:.3f} → '
         f'**{verdict[met["best_ade"]]}**',
-        f'- best-of-{tuning.samples} FDE ≤ {goals.best_fde:g} m: {means["chosen"][1]:.3f} → '
+        f'- best-of-{tuning.samples} FDE ≤ {goals.best_fde:g} m: {test["chosen"].best_fde:.3f} → '
         f'**{verdict[met["best_fde"]]}**',
         '',
     ]
