@@ -578,18 +578,8 @@ def goal_checks(results: ReportResults) -> list[GoalCheck]:
     label = f'stochastic GAT LM RMSE of tracked, undetected pedestrians, degraded sensing, ≤ {bound} × CVM'
     checks.append(_check(label, undetected, lambda r: r <= bound))
     checks += closed_loop_goals(results)
-    ethucy = results.ethucy or {}
-    gat, stochastic, cvm_run = (ethucy.get(m) for m in (Method.GAT, Method.GAT_STOCHASTIC, Method.CVM))
-    if gat and gat.result and cvm_run and cvm_run.result:
-        model, reference = gat.result.average, cvm_run.result.average
-        for name, value, bound in (('ADE', model.ade / reference.ade, GOALS.ethucy.ade_vs_cvm),
-                                   ('FDE', model.fde / reference.fde, GOALS.ethucy.fde_vs_cvm)):
-            checks.append(_check(f'ETH/UCY deterministic GAT {name} ≤ {bound} × CVM', value, lambda r, b=bound: r <= b))
-    if stochastic and stochastic.result:
-        average = stochastic.result.average
-        for name, value, bound in (('ADE', average.best_ade, GOALS.ethucy.best_ade),
-                                   ('FDE', average.best_fde, GOALS.ethucy.best_fde)):
-            checks.append(_check(f'ETH/UCY best of 20 {name} ≤ {bound} m', value, lambda v, b=bound: v <= b, 'm'))
+    vs_cvm, best_of_20 = ethucy_goals(results)
+    checks += vs_cvm + best_of_20
     checks += [check for check in (forecast_cost_goal(results),) if check is not None]
     if results.tracking:
         from dynoslam_experiments.report_tracking import tracking_goal_checks
@@ -723,17 +713,36 @@ def _input_options(settings: ReportSettings) -> str:
     return ''.join(f' {part}' for part in parts)
 
 
-def _ethucy_headline(results: ReportResults) -> str | None:
-    """ETH/UCY in one line: the deterministic GAT against CVM, the sampling models' best of 20, with verdicts."""
+def ethucy_goals(results: ReportResults) -> tuple[list[GoalCheck], list[GoalCheck]]:
+    """The ETH/UCY goals: the deterministic GAT's ADE and FDE against CVM, the stochastic GAT's best of 20 ADE and
+    FDE (each list empty when its runs are missing)."""
     runs = results.ethucy or {}
-    gat, stochastic, cvm_run, flow = (runs.get(m) for m in (Method.GAT, Method.GAT_STOCHASTIC, Method.CVM,
-                                                              Method.GAT_FLOW))
-    if not (gat and gat.result and cvm_run and cvm_run.result and stochastic and stochastic.result):
+    gat, stochastic, cvm_run = (runs.get(m) for m in (Method.GAT, Method.GAT_STOCHASTIC, Method.CVM))
+    vs_cvm, best_of_20 = [], []
+    if gat and gat.result and cvm_run and cvm_run.result:
+        model, reference = gat.result.average, cvm_run.result.average
+        for name, value, bound in (('ADE', model.ade / reference.ade, GOALS.ethucy.ade_vs_cvm),
+                                   ('FDE', model.fde / reference.fde, GOALS.ethucy.fde_vs_cvm)):
+            vs_cvm.append(_check(f'ETH/UCY deterministic GAT {name} ≤ {bound} × CVM', value, lambda r, b=bound: r <= b))
+    if stochastic and stochastic.result:
+        average = stochastic.result.average
+        for name, value, bound in (('ADE', average.best_ade, GOALS.ethucy.best_ade),
+                                   ('FDE', average.best_fde, GOALS.ethucy.best_fde)):
+            best_of_20.append(_check(f'ETH/UCY best of 20 {name} ≤ {bound} m', value, lambda v, b=bound: v <= b, 'm'))
+    return vs_cvm, best_of_20
+
+
+def _ethucy_headline(results: ReportResults) -> str | None:
+    """ETH/UCY in one line: the deterministic GAT against CVM, the sampling models' best of 20, with the verdicts
+    of ``ethucy_goals``."""
+    vs_cvm, best_of_20 = ethucy_goals(results)
+    if not (vs_cvm and best_of_20):
         return None
-    goals, ratio, best = GOALS.ethucy, gat.result.average.ade / cvm_run.result.average.ade, stochastic.result.average
-    best_met = best.best_ade <= goals.best_ade and best.best_fde <= goals.best_fde
-    text = (f'- ETH/UCY, leave one scene out: deterministic GAT ADE {ratio:.2f} × CVM (goal ≤ {goals.ade_vs_cvm} ×: '
-            f'{"yes" if ratio <= goals.ade_vs_cvm else "no"}); stochastic GAT best of 20 {best.best_ade:.3f} / '
+    runs, goals = results.ethucy, GOALS.ethucy
+    ade, best_met = vs_cvm[0], all(check.met for check in best_of_20)
+    best, flow = runs[Method.GAT_STOCHASTIC].result.average, runs.get(Method.GAT_FLOW)
+    text = (f'- ETH/UCY, leave one scene out: deterministic GAT ADE {ade.measured} CVM (goal ≤ {goals.ade_vs_cvm} ×: '
+            f'{ade.verdict}); stochastic GAT best of 20 {best.best_ade:.3f} / '
             f'{best.best_fde:.3f} m (goal ≤ {goals.best_ade} / {goals.best_fde} m: {"yes" if best_met else "no"})')
     if flow and flow.result and flow.result.average.best_ade is not None:
         text += f', flow-matching GAT {flow.result.average.best_ade:.3f} / {flow.result.average.best_fde:.3f} m'
