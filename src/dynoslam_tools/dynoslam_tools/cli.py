@@ -171,19 +171,10 @@ def _nodes(args: argparse.Namespace) -> list[str]:
 
 
 def _backend_readers(args: argparse.Namespace, overrides: dict[str, dict[str, object]], recorders: int) -> int:
-    """Subscribers the backend waits for on each of its outputs before its first estimate: the recorders, the
-    predictor (both outputs) and the planner when its CVM fallback reads slam/pedestrians too (it always reads
-    slam/robot_pose). Not counting the planner let the backend start on the recorder and the planner alone, before
-    it had matched the predictor, whose readiness only says the predictor sees the backend (discovery is not
-    symmetric): a CVM predictor, ready in 0.2 s once it stopped importing torch, then missed the first three
-    estimates (test_end_to_end, fresh clone, Dec 24). Without the predictor the backend publishes the forecasts,
-    whose markers only a recorder reads: the recorders alone then."""
-    from dynoslam_common.parameters import load_defaults
+    """``launcher.backend_readers`` of this launch's nodes and planner overrides."""
+    from dynoslam_tools.launcher import backend_readers
 
-    if args.no_predictor:
-        return recorders
-    planner = load_defaults('dynoslam_planner', 'mpc_planner') | overrides.get('mpc_planner', {})
-    return recorders + 1 + int(not args.no_planner and bool(planner['cvm_fallback']))
+    return backend_readers(recorders, not args.no_predictor, not args.no_planner, overrides.get('mpc_planner', {}))
 
 
 def _graph_specs(

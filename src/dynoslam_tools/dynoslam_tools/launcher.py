@@ -51,6 +51,23 @@ def node_command(module: str, parameters: dict[str, object], use_sim_time: bool)
     return [sys.executable, '-m', module, '--ros-args', *args]
 
 
+def backend_readers(recorders: int, predictor: bool, planner: bool, planner_parameters: dict[str, object]) -> int:
+    """Subscribers the backend waits for on each of its outputs before its first estimate
+    (``publish_after_subscribers``): the recorders, the predictor (both outputs) and the planner when its CVM
+    fallback reads slam/pedestrians too (it always reads slam/robot_pose; ``planner_parameters``: its overrides).
+    Not counting the planner let the backend start on the recorder and the planner alone, before it had matched
+    the predictor, whose readiness only says the predictor sees the backend (discovery is not symmetric): a CVM
+    predictor, ready in 0.2 s once it stopped importing torch, then missed the first three estimates
+    (test_end_to_end, fresh clone, Dec 24). Without the predictor the backend publishes the forecasts, whose
+    markers only a recorder reads: the recorders alone then."""
+    from dynoslam_common.parameters import load_defaults
+
+    if not predictor:
+        return recorders
+    fallback = (load_defaults('dynoslam_planner', 'mpc_planner') | planner_parameters)['cvm_fallback']
+    return recorders + 1 + int(planner and bool(fallback))
+
+
 def _ros_value(value: object) -> str:
     return str(value).lower() if isinstance(value, bool) else str(value)
 

@@ -42,7 +42,7 @@ from dynoslam_experiments.closed_loop import ClosedLoopConfig, proximity
 from dynoslam_experiments.runs import machine
 from dynoslam_msgs.msg import PlannerStatus
 from dynoslam_sim.scenario import generate_scenario
-from dynoslam_tools.launcher import STOP_TIMEOUT_S, node_command
+from dynoslam_tools.launcher import STOP_TIMEOUT_S, backend_readers, node_command
 from dynoslam_tools.soak import (
     INJECTION_PROBABILITY,
     READABLE_BEFORE_KILL_S,
@@ -216,9 +216,9 @@ class Soak:
         scenario = generate_scenario(first_seed)
         timeout = self.config.ready_timeout_s
         return {
-            'dynamic_slam': node_command('dynoslam_backend.dynamic_slam_node', {  # waits for the recorder, the
-                # predictor and the planner (its CVM fallback reads both outputs), as launch's (cli._backend_readers)
-                'initial_pose': [float(v) for v in scenario.robot_start], 'publish_after_subscribers': 3,
+            'dynamic_slam': node_command('dynoslam_backend.dynamic_slam_node', {
+                'initial_pose': [float(v) for v in scenario.robot_start],
+                'publish_after_subscribers': backend_readers(1, predictor=True, planner=True, planner_parameters={}),
                 'publish_timeout': timeout, 'publish_predictions': False}, True),
             'motion_predictor': node_command('dynoslam_predictor.motion_predictor_node', {
                 'model': self.config.model, 'publish_after_subscribers': 1, 'publish_timeout': timeout}, True),
