@@ -9,7 +9,6 @@ scene: the evaluated pedestrians are not marked in the ``History``.
 from __future__ import annotations
 
 import functools
-import json
 import os
 import sys
 from collections.abc import Callable, Iterator, Sequence
@@ -394,14 +393,17 @@ def _train_flow_fold(
     """The flow head on the fold's shipped GAT (frozen; its weights' SHA-256 in the card), trained
     as the simulated one (``flow.train_flow``) on the fold's windows: 12 steps, metrics at 2.4 and 4.8 s. No
     rotation augmentation: the encoder's features are in each agent's ego frame already (see ``train_fold``)."""
-    import torch
-
     from dynoslam_predictor.evaluation import Windows
-    from dynoslam_predictor.flow import FlowConfig, FlowTrainingConfig, save_flow, train_flow
+    from dynoslam_predictor.flow import (
+        ENCODER_STEM,
+        FlowConfig,
+        FlowTrainingConfig,
+        read_encoder,
+        save_flow,
+        train_flow,
+    )
 
-    encoder_dir = weights_dir(fold)
-    encoder_card = json.loads((encoder_dir / 'gat.json').read_text())
-    encoder_state = torch.load(encoder_dir / 'gat.pt', weights_only=True)
+    encoder_card, encoder_state = read_encoder(weights_dir(fold))
     history = encoder_card['network']['features']['history']
     config = FlowTrainingConfig(max_minutes=training.minutes, metric_times=(DT * PREDICTED / 2, DT * PREDICTED))
     config = _with_fold_steps(config, training, fold, 'gat_flow', len(train))
@@ -409,7 +411,7 @@ def _train_flow_fold(
                                  encoder_card, encoder_state, config, FlowConfig(horizon=PREDICTED), progress=False)
     if training.save_to is not None:
         _describe_fold(card, fold, ModelName.GAT_FLOW.network, training)
-        card['data']['encoder'] = f'{weights_dir(fold, Path()).as_posix()}/gat.json'
+        card['data']['encoder'] = f'{weights_dir(fold, Path()).as_posix()}/{ENCODER_STEM}.json'
         save_flow(predictor, card, weights_dir(fold, training.save_to))
     return predictor
 

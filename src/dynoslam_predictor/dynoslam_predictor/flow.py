@@ -421,6 +421,12 @@ def flow_predictor_from_state(card: dict, state_dict: dict) -> FlowPredictor:
 
 ENCODER_STEM = 'gat'
 """The weights (``<init>/gat.pt`` and its card) the flow head's frozen encoder is copied from."""
+
+
+def read_encoder(directory: Path) -> tuple[dict, dict]:
+    """The card and weights (``torch.load(weights_only=True)``) of the GAT in ``directory`` a flow head trains on."""
+    card = json.loads((directory / f'{ENCODER_STEM}.json').read_text())
+    return card, torch.load(directory / f'{ENCODER_STEM}.pt', weights_only=True)
 CARD_FORMAT = 2  # as training.CARD_FORMAT: with a ``provenance`` block
 
 

@@ -41,7 +41,7 @@ class Sampling:
 
     The noise head is trained by the Gaussian NLL of independent per-step draws, and ``noise_scale`` fitted to
     the forecast's coverage; a best-of-N score wants other samples: persistent deviations at a smaller scale
-    (``ethucy.tune_sampling`` chooses both on the validation scenes)."""
+    (``ethucy_sampling.tune`` chooses both on the validation scenes)."""
 
     correlation: float = 0.0  # AR(1) step-to-step correlation of each rollout's draws (network.noise_with_silent_first)
     scale_factor: float = 1.0  # on the card's ``noise_scale``

@@ -15,7 +15,15 @@ from dynoslam_common.parallel import add_engine_arguments, engine_config
 from dynoslam_experiments.dataset import TABLES, episode_path, load_trajectories, split_seeds
 from dynoslam_experiments.estimated import ExtractionConfig, extract
 from dynoslam_predictor.evaluation import Windows
-from dynoslam_predictor.flow import BASES, ENCODER_STEM, FlowConfig, FlowTrainingConfig, save_flow, train_flow
+from dynoslam_predictor.flow import (
+    BASES,
+    ENCODER_STEM,
+    FlowConfig,
+    FlowTrainingConfig,
+    read_encoder,
+    save_flow,
+    train_flow,
+)
 from dynoslam_predictor.models import WEIGHTS_DIR
 from dynoslam_predictor.provenance import (
     DATA_PLACEHOLDER,
@@ -215,8 +223,7 @@ def _train_flow(args: argparse.Namespace) -> dict:
     """``--model gat_flow``: the flow head on the frozen GAT of ``--init``; test scores through the protocol."""
     engine = engine_config(args)
     init = args.init or WEIGHTS_DIR
-    encoder_card = json.loads((init / f'{ENCODER_STEM}.json').read_text())
-    encoder_state = torch.load(init / f'{ENCODER_STEM}.pt', weights_only=True)
+    encoder_card, encoder_state = read_encoder(init)
     seeds = generated_seeds(args.data, 'train', args.limit)
     split = len(seeds) - max(1, round(args.val_fraction * len(seeds)))
     flow_config = FlowConfig(euler_steps=args.euler_steps, base=args.base)
