@@ -90,7 +90,7 @@ class ReferenceCore:
             estimate = self.core.update(step_input, priors)
         else:
             estimate = self.tracker.update(self.core, step_input, priors)
-        return estimate, messages.confirmed_pedestrians(estimate, self.core.builder.tracks, p['min_track_detections'])
+        return estimate, self.core.confirmed(estimate)
 
 
 class Probe(Node):

@@ -76,6 +76,7 @@ def backend_config(p: dict[str, Any]) -> BackendConfig:
         acceleration_std=p['acceleration_std'],
         huber_k=p['huber_k'],
         max_missed_steps=p['max_missed_steps'],
+        min_track_detections=p['min_track_detections'],
         initial_pose_std=tuple(p['initial_pose_std']),
         forecast_acceleration_density=p['forecast_acceleration_density'],
         fallback_velocity_std=p['fallback_velocity_std'],
@@ -338,8 +339,7 @@ class DynamicSlamNode(Node):
 
     def output_messages(self, estimate: StepEstimate, step_dt: float) -> tuple[Any, ...]:
         """Pose, confirmed pedestrians, their forecasts and the forecast markers of one step."""
-        tracks = self.core.builder.tracks
-        confirmed = messages.confirmed_pedestrians(estimate, tracks, self.params['min_track_detections'])
+        confirmed = self.core.confirmed(estimate)
         outputs = (messages.robot_pose_message(estimate), messages.pedestrians_message(estimate.time_ns, confirmed))
         if not self.forecast_pubs:
             return outputs

@@ -79,6 +79,12 @@ class BackendConfig:
     below its bounds [2.77, 3.23], 5e-4 m gives 2.90, robot RMSE 0.0231 m either way."""
     huber_k: float = 0.0  # > 0: Huber-robust detections with this threshold (in sigmas)
     max_missed_steps: int = 5  # with a motion prior, track through this many missed detections
+    min_track_detections: int = 2
+    """Publish (and plan around) only the pedestrians detected at least this often: one stray detection (clutter,
+    a wrong association) is not announced. The node's output and the in-process closed loop both take
+    :meth:`~dynoslam_backend.slam.DynamicSlam.confirmed`, so the planner sees the same pedestrians either way (the
+    closed loop took every detected one before, a tick earlier than the graph and without the ones tracked
+    through a miss: on seed 6001 without ids the graph's robot then met a crowd the in-process one waited for)."""
     initial_pose_std: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)  # x, y [m], theta [rad]
     fallback_velocity_std: float = 0.5  # learned prior missing for a pedestrian: CVM guess, this sigma [m/s]
     missing_odometry_inflation: float = 3.0  # sigma factor when the last odometry stands in for a missing one

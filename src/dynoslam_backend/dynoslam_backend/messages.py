@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from geometry_msgs.msg import Point, PoseWithCovarianceStamped, Vector3
@@ -11,7 +11,6 @@ from nav_msgs.msg import Odometry
 from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import Marker, MarkerArray
 
-from dynoslam_backend.graph import Track
 from dynoslam_backend.inputs import DetectionsInput, OdometryInput
 from dynoslam_backend.landmarks import LandmarkEstimate
 from dynoslam_backend.slam import PedestrianEstimate, StepEstimate, map_frame_covariance
@@ -63,15 +62,6 @@ def robot_pose_message(estimate: StepEstimate) -> PoseWithCovarianceStamped:
     covariance[np.ix_(ROS_POSE_INDICES, ROS_POSE_INDICES)] = planar
     message.pose.covariance = covariance.ravel().tolist()
     return message
-
-
-def confirmed_pedestrians(
-    estimate: StepEstimate, tracks: Mapping[int, Track], min_detections: int
-) -> list[PedestrianEstimate]:
-    """The pedestrians whose track has at least ``min_detections`` detections."""
-    return [
-        p for p in estimate.pedestrians if (track := tracks.get(p.pedestrian)) and track.detections >= min_detections
-    ]
 
 
 def _agent_state(pedestrian: PedestrianEstimate) -> AgentState:

@@ -409,6 +409,12 @@ class DynamicSlam:
         for landmark, rows in history.items():
             self.builder.landmark_history[landmark] = [row for row in rows if row[0] in self.keys_at]
 
+    def confirmed(self, estimate: StepEstimate) -> list[PedestrianEstimate]:
+        """The pedestrians of ``estimate`` whose track has ``config.min_track_detections`` detections or more,
+        detected at this step or tracked through a miss: what the node publishes and the closed loop plans around."""
+        tracks, needed = self.builder.tracks, self.config.min_track_detections
+        return [p for p in estimate.pedestrians if (track := tracks.get(p.pedestrian)) and track.detections >= needed]
+
     def landmark_estimates(self) -> list[LandmarkEstimate]:
         """Every static landmark's current estimate with its marginal covariance (map frame)."""
         return landmark_estimates(self.smoother, self.builder.landmarks)

@@ -24,7 +24,6 @@ under 0.45 m is already a collision (radii 0.35 + 0.3 m), so the zones are measu
 from __future__ import annotations
 
 import enum
-from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
@@ -38,19 +37,19 @@ from dynoslam_backend.tracking import SweepTracker
 from dynoslam_common.agent_ids import Association
 from dynoslam_common.forecasts import PedestrianForecast, static_obstacle
 from dynoslam_common.metrics import MeanInterval, Percentiles, mean_interval, rate_interval
-from dynoslam_common.padding import padded
 from dynoslam_common.records import NOT_STORED
 from dynoslam_experiments.slam_evaluation import association_view, detections_input
 from dynoslam_planner.forecast_age import shifted
 from dynoslam_planner.latency import SentCommand, pose_at
 from dynoslam_planner.mpc import MpcPlanner, PlannerConfig, PlanStatus
+from dynoslam_predictor.histories import HistoryBuffer
 from dynoslam_sim.scenario import Scenario, ScenarioConfig, generate_scenario
 from dynoslam_sim.sensors import SensorConfig
 from dynoslam_sim.simulation import GroundTruth, Simulation, SimulationConfig, Status
 
 PERCEPTIONS = ('ground_truth', 'slam')
 PREDICTORS = ('none', 'cvm', 'learned')  # learned: a forecaster passed to run_episode
-HISTORY_LENGTH = 8  # perceived positions kept per pedestrian for a learned forecaster
+HISTORY_LENGTH = 8  # perceived positions kept per pedestrian for a learned forecaster (the shipped models read 6)
 
 PlannerForecaster = Callable[[list[int], np.ndarray, np.ndarray | None, int], list[PedestrianForecast]]
 """(ids, histories (P, L, 2) NaN-padded, robot history (L, 2) or None, horizon) -> one obstacle per id."""
@@ -255,13 +254,6 @@ def post_obstacles(
     ]
 
 
-def _history_arrays(tracks: dict[int, deque], robot: deque) -> tuple[list[int], np.ndarray, np.ndarray | None]:
-    """The pedestrians with two positions or more, NaN-padded to HISTORY_LENGTH, and the robot's history."""
-    ids = sorted(p for p, track in tracks.items() if len(track) >= 2)
-    positions = padded([np.array(tracks[p]) for p in ids], HISTORY_LENGTH)
-    return ids, positions, np.array(robot) if len(robot) == HISTORY_LENGTH else None
-
-
 def run_episode(
     seed: int,
     config: ClosedLoopConfig,
@@ -276,8 +268,6 @@ def run_episode(
     if (config.predictor == 'learned') != (make_forecaster is not None):
         raise ValueError("a forecaster goes with predictor 'learned' and only with it")
     forecaster = make_forecaster() if make_forecaster else None
-    tracks: dict[int, deque] = {}
-    robot_track: deque = deque(maxlen=HISTORY_LENGTH)
     scenario = generate_scenario(seed, config.scenario, config.pedestrians)
     sensors = SensorConfig(association=config.association)
     sim = Simulation(scenario, SimulationConfig(max_duration=config.max_duration, sensors=sensors))
@@ -285,6 +275,7 @@ def run_episode(
     slam = DynamicSlam(config.backend, scenario.robot_start) if config.perception == 'slam' else None
     tracker = SweepTracker(association_view(sensors)) if config.association is Association.NONE else None
     dt = sim.tick_period_ns * 1e-9
+    histories = HistoryBuffer(HISTORY_LENGTH, dt)  # the motion_predictor node's histories of the estimates
     observation, odometry = sim.observe(), None
     command = (0.0, 0.0)
     # The node graph plans from the estimate of the last tick and its command reaches the simulator a tick later
@@ -316,17 +307,15 @@ def run_episode(
             )
             step_input = StepInput(observation.time_ns, measured, detections_input(observation.detections))
             estimate = slam.update(step_input) if tracker is None else tracker.update(slam, step_input)
-            pose, pedestrians = estimate.robot_pose, [p for p in estimate.pedestrians if p.detected]
+            pose, pedestrians = estimate.robot_pose, slam.confirmed(estimate)  # what the node publishes
         believed_at_goal |= bool(np.hypot(*(pose[:2] - scenario.robot_goal)) < sim.config.goal_radius)
-        tracks = {p.pedestrian: tracks.get(p.pedestrian, deque(maxlen=HISTORY_LENGTH)) for p in pedestrians}
-        for pedestrian in pedestrians:
-            tracks[pedestrian.pedestrian].append(pedestrian.position.copy())
-        robot_track.append(np.array(pose[:2]))
+        histories.add(observation.time_ns, {p.pedestrian: p.position for p in pedestrians}, np.array(pose[:2]))
         if forecaster is None:
             obstacles = planner_obstacles(pedestrians, config, dt)
         else:
-            ids, histories, robot_history = _history_arrays(tracks, robot_track)
-            obstacles = forecaster(ids, histories, robot_history, config.planner.horizon) if ids else []
+            ids, history = histories.history(dt)
+            obstacles = [] if history is None else forecaster(ids, history.positions, history.robot,
+                                                                config.planner.horizon)
         if scenario.landmarks_are_obstacles:
             obstacles = obstacles + post_obstacles(slam, truth, config, dt)
         # Plan from the instant the new command starts at, as the node does: the pose carried forward over the
