@@ -122,3 +122,19 @@ def test_the_backend_waits_for_every_reader_of_its_outputs_before_its_first_esti
     assert _backend_readers(graph, {'mpc_planner': {'cvm_fallback': False}}, 1) == 2  # reads slam/robot_pose only
     assert _backend_readers(Namespace(no_predictor=False, no_planner=True), {}, 1) == 2
     assert _backend_readers(Namespace(no_predictor=True, no_planner=False), {}, 1) == 1  # its markers: recorder only
+
+
+def test_with_a_planner_the_simulator_waits_for_its_first_command() -> None:
+    """The autopilot drives only a launch without a planner (else it drove the first tick blind)."""
+    from argparse import Namespace
+
+    from dynoslam_tools.cli import _sim_parameters
+
+    def launch(**flags: bool) -> Namespace:
+        return Namespace(seed=6001, rate=1.0, association='none', **{'no_backend': False, 'no_predictor': False,
+                                                                     'no_planner': False, **flags})
+
+    assert _sim_parameters(launch(), 1)['autopilot'] is False
+    assert _sim_parameters(launch(no_planner=True), 1)['autopilot'] is True
+    assert _sim_parameters(launch(no_backend=True), 0)['autopilot'] is True
+    assert _sim_parameters(launch(), 1)['start_after_sensor_subscribers'] == 2

@@ -127,15 +127,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     if bag is not None and bag.exists():
         raise UsageError(f'{bag} exists already; choose another --name or --bag-dir')
     recorders, backends = int(bag is not None), int(not args.no_backend)
-    sim_parameters: dict[str, object] = {
-        'seed': args.seed,
-        'real_time_factor': args.rate,
-        'start_after_subscribers': recorders,  # every topic
-        'start_after_sensor_subscribers': recorders + backends,  # odom and detections
-        'wait_for_start': True,  # the clock starts when every node is ready (the launcher's start signal)
-        'association': args.association,
-    }
-    sim_parameters.update(overrides.pop('hsfm_sim', {}))
+    sim_parameters = _sim_parameters(args, recorders) | overrides.pop('hsfm_sim', {})
     if str(sim_parameters['wait_for_start']).lower() != 'true':
         raise SystemExit('error: hsfm_sim.wait_for_start is the launcher\'s: the clock starts when every node is ready')
     specs = [
@@ -160,6 +152,25 @@ def cmd_launch(args: argparse.Namespace) -> int:
         result['error'] = launcher.error
     _emit(result, args.json)
     return code
+
+
+def _sim_parameters(args: argparse.Namespace, recorders: int) -> dict[str, object]:
+    """The simulator's parameters in ``launch``, before the ``-p`` overrides.
+
+    With a planner the autopilot is off: the robot stands until the planner's first command, as the in-process
+    loop's does (its first command is a stop). The autopilot drove it blind for the tick before that command
+    arrived: on seed 6001 without ids the graph's robot was then 0.3 m further into a crowd the in-process one
+    waited for (graph-eval, Dec 24).
+    """
+    return {
+        'seed': args.seed,
+        'real_time_factor': args.rate,
+        'start_after_subscribers': recorders,  # every topic
+        'start_after_sensor_subscribers': recorders + int(not args.no_backend),  # odom and detections
+        'wait_for_start': True,  # the clock starts when every node is ready (the launcher's start signal)
+        'association': args.association,
+        'autopilot': 'mpc_planner' not in _nodes(args),
+    }
 
 
 def _nodes(args: argparse.Namespace) -> list[str]:
