@@ -222,6 +222,24 @@ def test_tracks_survive_short_misses_with_a_prior_and_end_after_long_ones() -> N
     assert 1 not in {p.pedestrian for p in none[21].pedestrians}  # without a prior nothing to predict with
 
 
+def test_confirmed_pedestrians_have_enough_detections_and_include_the_ones_tracked_through_a_miss() -> None:
+    """What the node publishes and the closed loop plans around: a new track once it has min_track_detections
+    detections, a confirmed one also while it is predicted through a miss."""
+    visible = np.ones((12, 2), dtype=bool)
+    visible[:6, 1] = False  # pedestrian 2 appears at step 6
+    visible[8, 0] = False  # pedestrian 1 missed once
+    data = synthetic(12, np.array([[1.0, 0.0], [0.0, 1.0]]), seed=2, visible=visible)
+    for needed in (1, 2, 3):
+        slam = DynamicSlam(BackendConfig(min_track_detections=needed), tuple(data.robot[0]))
+        estimates, confirmed = [], []
+        for step in data.inputs:
+            estimates.append(slam.update(step))
+            confirmed.append({p.pedestrian for p in slam.confirmed(estimates[-1])})
+        assert not next(p for p in estimates[8].pedestrians if p.pedestrian == 1).detected
+        assert [s for s in range(12) if 1 in confirmed[s]] == list(range(needed - 1, 12))  # step 8 too (a miss)
+        assert [s for s in range(12) if 2 in confirmed[s]] == list(range(5 + needed, 12))
+
+
 def test_bad_inputs_are_dropped_with_a_reason() -> None:
     slam = DynamicSlam(BackendConfig(), (0.0, 0.0, 0.0))
     slam.update(

@@ -197,3 +197,28 @@ def test_scoring_needs_no_estimated_id_so_track_ids_score_the_same(bags) -> None
     )
     by_id, by_track = score_episode(bag, SPEC), score_episode(relabelled, SPEC)
     assert by_track.as_row() == by_id.as_row()
+
+
+def test_the_in_process_twin_forecasts_with_the_predictor_node_s_model_cvm_too(monkeypatch) -> None:
+    """graph-eval's in-process loop takes the motion_predictor's model, also CVM (last displacement, covariance
+    from the acceleration density), not the backend's own CVM forecast the graph does not plan with."""
+    from argparse import Namespace
+
+    from dynoslam_experiments import runs, slam_priors
+    from dynoslam_tools.graph_eval import in_process_experiment
+
+    made: list[str] = []
+    original = slam_priors.make_planner_forecaster
+
+    def recording(model: str, **options: object):
+        made.append(model)
+        return original(model, **options)
+
+    monkeypatch.setattr(slam_priors, 'make_planner_forecaster', recording)
+    experiment = in_process_experiment(Namespace(model='cvm', episodes=1, seed=1, association='ids'))
+    assert experiment.predictor_node and experiment.perception == 'slam'
+    episodes, _ = runs.run_closed_loop(experiment)
+    assert made == ['cvm'] and episodes[0].success
+    made.clear()
+    runs.run_closed_loop(runs.ClosedLoopExperiment(predictor='cvm', episodes=1, seed=1))
+    assert made == []  # without it, 'cvm' is the backend's forecast

@@ -213,6 +213,11 @@ class ClosedLoopExperiment:
     landmarks: int | None = None  # static posts; None: the scenario's default (8), 0: none
     command_delay_ticks: int = 1  # ticks between the state a command is planned from and its effect (the graph's)
     association: str = 'ids'  # ids: the sensor's; none: no ids, the backend associates (slam perception only)
+    predictor_node: bool = False
+    """True: the forecasts are the motion_predictor node's model on the perceived histories, CVM's too (what the
+    graph's planner gets: CVM from the last displacement, its covariance from the acceleration density alone);
+    False: ``predictor`` 'cvm' is the backend's own CVM forecast (its velocity estimate and propagated covariance,
+    what the graph publishes without a predictor). graph-eval compares the graph with True."""
 
 
 def run_closed_loop(experiment: ClosedLoopExperiment) -> tuple[list[ClosedLoopEpisode], ClosedLoopRun]:
@@ -223,7 +228,7 @@ def run_closed_loop(experiment: ClosedLoopExperiment) -> tuple[list[ClosedLoopEp
     from dynoslam_planner.mpc import PlannerConfig
 
     planner = PlannerConfig() if experiment.confidence is None else PlannerConfig(confidence=experiment.confidence)
-    learned = experiment.predictor in LEARNED_MODELS
+    learned = experiment.predictor in LEARNED_MODELS or (experiment.predictor_node and experiment.predictor == 'cvm')
     config = ClosedLoopConfig(
         perception=experiment.perception,
         predictor='learned' if learned else experiment.predictor,

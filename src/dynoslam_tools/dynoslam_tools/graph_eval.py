@@ -182,11 +182,19 @@ def run_graph_episode(seed: int, args: argparse.Namespace, directory: Path) -> G
     return replace(score_episode(read_bag(bag), spec), cpu_s=cpu, wall_s=wall_s, exit_code=process.returncode)
 
 
-def _in_process(args: argparse.Namespace) -> dict[str, Any]:
-    """The in-process closed loop on the same seeds: SLAM perception, the same model."""
-    experiment = ClosedLoopExperiment(
-        perception='slam', predictor=args.model, episodes=args.episodes, seed=args.seed, association=args.association
+def in_process_experiment(args: argparse.Namespace) -> ClosedLoopExperiment:
+    """The in-process twin of graph-eval's episodes: SLAM perception, the launch's association, and the forecasts
+    of the motion_predictor's model, also for CVM (the backend's own CVM forecast differs: velocity node against
+    the last displacement)."""
+    return ClosedLoopExperiment(
+        perception='slam', predictor=args.model, episodes=args.episodes, seed=args.seed, association=args.association,
+        predictor_node=True,
     )
+
+
+def _in_process(args: argparse.Namespace) -> dict[str, Any]:
+    """The in-process closed loop on the same seeds: SLAM perception, the same model (the predictor node's, CVM too)."""
+    experiment = in_process_experiment(args)
     _, run = run_closed_loop(experiment)
     return in_process_row(run.summary)
 
