@@ -411,7 +411,10 @@ class DynamicSlam:
 
     def confirmed(self, estimate: StepEstimate) -> list[PedestrianEstimate]:
         """The pedestrians of ``estimate`` whose track has ``config.min_track_detections`` detections or more,
-        detected at this step or tracked through a miss: what the node publishes and the closed loop plans around."""
+        detected at this step or tracked through a miss: what the node publishes and the closed loop plans around.
+
+        The tracks are the current ones: call it with the estimate of the last update.
+        """
         tracks, needed = self.builder.tracks, self.config.min_track_detections
         return [p for p in estimate.pedestrians if (track := tracks.get(p.pedestrian)) and track.detections >= needed]
 
