@@ -222,3 +222,29 @@ def test_the_in_process_twin_forecasts_with_the_predictor_node_s_model_cvm_too(m
     made.clear()
     runs.run_closed_loop(runs.ClosedLoopExperiment(predictor='cvm', episodes=1, seed=1))
     assert made == []  # without it, 'cvm' is the backend's forecast
+
+
+def test_seed_by_seed_pairs_outcomes_and_times_and_tests_the_sign_of_the_time_gap() -> None:
+    from dynoslam_experiments.graph_scoring import paired_gap, sign_test
+
+    assert sign_test(0, 0) == 1.0 and sign_test(3, 3) == 1.0
+    assert sign_test(5, 0) == pytest.approx(2 / 32) and sign_test(0, 6) == pytest.approx(2 / 64)
+
+    def row(seed: int, success: bool, time: float, collision: bool = False) -> dict[str, object]:
+        return {'seed': seed, 'success': success, 'collision': collision, 'time_to_goal': time}
+
+    graph = [row(1, True, 5.0), row(2, True, 6.1), row(3, False, math.nan), row(4, True, 7.0, True), row(9, True, 1.0)]
+    in_process = [row(1, True, 5.0), row(2, True, 6.0), row(3, True, 4.0), row(4, True, 7.5), row(5, True, 3.0)]
+    gap = paired_gap(graph, in_process)
+    assert gap.seeds == 4  # 9 and 5 ran in one loop only
+    assert gap.success_only_in_process == [3] and gap.success_only_graph == []
+    assert gap.collision_only_graph == [4] and gap.collision_only_in_process == []
+    assert (gap.later, gap.earlier, gap.same) == (1, 1, 1)
+    assert gap.time_to_goal_median == pytest.approx(0.0) and gap.time_to_goal_mean == pytest.approx(-0.4 / 3)
+    assert gap.sign_p == 1.0 and not gap.systematic
+    lines = gap.describe()
+    assert 'only in-process: 3' in lines[1] and 'no systematic gap' in lines[-1]
+
+    later = paired_gap([row(s, True, 6.0) for s in range(8)], [row(s, True, 5.0) for s in range(8)])
+    assert later.later == 8 and later.sign_p == pytest.approx(2 / 256) and later.systematic
+    assert 'a systematic gap' in later.describe()[-1]

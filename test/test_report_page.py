@@ -306,7 +306,11 @@ def test_the_graph_section_shows_both_sides_and_the_computed_verdicts() -> None:
               'in_process': in_process, 'goals': {'success rate (graph >= in-process - 3 points)': 'not met'}}
     text = '\n'.join(graph_section(result))
     assert '6000–6049' in text and '| success rate | 0.900 [0.800, 0.950] | 0.960 [0.900, 0.990] | -0.060 |' in text
-    assert '- success rate (graph >= in-process - 3 points): **not met**' in text
+    assert '- success rate (graph >= in-process - 3 points): **not met**' in text and 'Seed by seed' not in text
+    result['per_episode'] = [{'seed': 6000, 'success': True, 'collision': False, 'time_to_goal': 7.0}]
+    result['in_process_per_episode'] = [{'seed': 6000, 'success': True, 'collision': False, 'time_to_goal': 6.5}]
+    text = '\n'.join(graph_section(result))
+    assert 'Seed by seed' in text and 'the graph later on 1, earlier on 0' in text
 
 
 def tracking_run(mota: float, id_switches: float, rmse: float, degraded: bool = False) -> BackendRun:

@@ -17,7 +17,7 @@ import numpy as np
 
 from dynoslam_common import metrics
 from dynoslam_experiments.bag_episode import FALLBACK, STOPPED, BagEpisode
-from dynoslam_experiments.closed_loop import ClosedLoopConfig, ClosedLoopSummary, proximity
+from dynoslam_experiments.closed_loop import ClosedLoopConfig, ClosedLoopEpisode, ClosedLoopSummary, proximity
 
 SUCCESS_GAP = 0.03
 """The graph's success rate may be at most 3 points below the in-process loop's (same seeds, model, perception)."""
@@ -26,6 +26,10 @@ MAX_FORECAST_AGE_P95_S = 0.150
 plus half a tick of jitter)."""
 MIN_FRESH_SHARE = 0.99
 """Share of planner ticks that must have a fresh forecast (the others stop the robot or plan from stale data)."""
+SAME_TIME_S = 0.05
+"""[s] Times to goal closer than this are the same (half of the 0.1 s tick they are multiples of)."""
+SIGN_TEST_LEVEL = 0.05
+"""Two-sided level of the paired sign test below which the graph is later (or earlier) than in-process by system."""
 
 
 class AgeSource(Enum):
@@ -188,6 +192,88 @@ def in_process_row(summary: ClosedLoopSummary) -> dict[str, object]:
         Verdict.UNAVAILABLE.value if solve is None else {'median': solve.median, 'p95': solve.p95, 'max': solve.max}
     )
     return row
+
+
+def in_process_episode_row(episode: ClosedLoopEpisode) -> dict[str, object]:
+    """One in-process episode with the keys ``paired_gap`` reads (as ``GraphEpisode.as_row``)."""
+    return {'seed': episode.seed, 'success': episode.success, 'collision': episode.collision,
+            'min_distance': episode.min_distance, 'time_to_goal': episode.time_to_goal, 'fallbacks': episode.fallbacks}
+
+
+def sign_test(later: int, earlier: int) -> float:
+    """Two-sided exact sign test: the probability of a split at least this uneven if either way were as likely."""
+    n, k = later + earlier, min(later, earlier)
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2.0**n
+    return min(1.0, 2.0 * tail)
+
+
+@dataclass(frozen=True)
+class PairedGap:
+    """The graph against the in-process loop seed by seed (the means compare different sets of successes).
+
+    ``later`` / ``earlier`` / ``same``: seeds both loops reached, the graph later / earlier / within
+    ``SAME_TIME_S``; ``sign_p``: the sign test of later against earlier; ``systematic``: below ``SIGN_TEST_LEVEL``.
+    """
+
+    seeds: int  # in both runs
+    success_only_graph: list[int]
+    success_only_in_process: list[int]
+    collision_only_graph: list[int]
+    collision_only_in_process: list[int]
+    later: int
+    earlier: int
+    same: int
+    time_to_goal_median: float  # [s] graph minus in-process over the seeds both reached (NaN if none)
+    time_to_goal_mean: float  # [s]
+    sign_p: float
+
+    @property
+    def systematic(self) -> bool:
+        return self.sign_p < SIGN_TEST_LEVEL
+
+    def describe(self) -> list[str]:
+        """Markdown lines: the seeds whose outcome differs, then the times to goal."""
+        def listed(seeds: list[int]) -> str:
+            return ', '.join(str(s) for s in seeds) or 'none'
+
+        both = self.later + self.earlier + self.same
+        verdict = 'a systematic gap' if self.systematic else 'no systematic gap'
+        return [
+            f'- seeds in both runs: {self.seeds}',
+            f'- success only in the graph: {listed(self.success_only_graph)}; only in-process: '
+            f'{listed(self.success_only_in_process)}',
+            f'- collision only in the graph: {listed(self.collision_only_graph)}; only in-process: '
+            f'{listed(self.collision_only_in_process)}',
+            f'- time to goal over the {both} seeds both reached, graph minus in-process: median '
+            f'{self.time_to_goal_median:+.2f} s, mean {self.time_to_goal_mean:+.2f} s; the graph later on '
+            f'{self.later}, earlier on {self.earlier}, the same (within {SAME_TIME_S} s) on {self.same}',
+            f'- sign test of later against earlier: p = {self.sign_p:.3g}: {verdict} '
+            f'(at {SIGN_TEST_LEVEL:g}, two-sided)',
+        ]
+
+
+def paired_gap(graph: list[dict[str, object]], in_process: list[dict[str, object]]) -> PairedGap:
+    """Pair the episode rows (``GraphEpisode.as_row``, ``in_process_episode_row``) by seed."""
+    theirs = {int(row['seed']): row for row in in_process}
+    pairs = [(row, theirs[int(row['seed'])]) for row in graph if int(row['seed']) in theirs]
+
+    def only(key: str, first: int) -> list[int]:
+        return [int(a['seed']) for a, b in pairs if bool((a, b)[first][key]) and not bool((a, b)[1 - first][key])]
+
+    differences = np.array([float(a['time_to_goal']) - float(b['time_to_goal']) for a, b in pairs
+                            if a['success'] and b['success']])
+    later, earlier = int(np.sum(differences > SAME_TIME_S)), int(np.sum(differences < -SAME_TIME_S))
+    return PairedGap(
+        seeds=len(pairs),
+        success_only_graph=only('success', 0), success_only_in_process=only('success', 1),
+        collision_only_graph=only('collision', 0), collision_only_in_process=only('collision', 1),
+        later=later, earlier=earlier, same=len(differences) - later - earlier,
+        time_to_goal_median=float(np.median(differences)) if len(differences) else math.nan,
+        time_to_goal_mean=float(np.mean(differences)) if len(differences) else math.nan,
+        sign_p=sign_test(later, earlier),
+    )
 
 
 def _spread(values: np.ndarray, scale: float = 1.0) -> dict[str, float] | str:

@@ -811,10 +811,13 @@ def headline(results: ReportResults) -> list[str]:
 
 def graph_section(result: dict[str, Any]) -> list[str]:
     """Section 4b: ``dynoslam graph-eval``'s run of the node graph beside the in-process loop on the same seeds."""
-    from dynoslam_experiments.graph_scoring import comparison_table
+    from dynoslam_experiments.graph_scoring import comparison_table, paired_gap
 
     first, last = result['seeds']
     verdicts = [f'- {name}: **{verdict}**' for name, verdict in result['goals'].items()]
+    if result.get('in_process_per_episode'):  # graph-eval from Dec 24 on keeps the in-process episodes
+        verdicts += ['', 'Seed by seed:', '',
+                     *paired_gap(result['per_episode'], result['in_process_per_episode']).describe()]
     return [
         '## 4b. Through the ROS graph (processes, DDS, real time) beside the in-process loop',
         '',

@@ -24,7 +24,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +37,9 @@ from dynoslam_experiments.graph_scoring import (
     GraphEpisode,
     comparison_table,
     goals,
+    in_process_episode_row,
     in_process_row,
+    paired_gap,
     score_episode,
     summarize,
 )
@@ -192,11 +194,11 @@ def in_process_experiment(args: argparse.Namespace) -> ClosedLoopExperiment:
     )
 
 
-def _in_process(args: argparse.Namespace) -> dict[str, Any]:
-    """The in-process closed loop on the same seeds: SLAM perception, the same model (the predictor node's, CVM too)."""
-    experiment = in_process_experiment(args)
-    _, run = run_closed_loop(experiment)
-    return in_process_row(run.summary)
+def _in_process(args: argparse.Namespace) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The in-process closed loop on the same seeds (SLAM perception, the same model: the predictor node's, CVM
+    too): its summary row and its episodes' rows."""
+    episodes, run = run_closed_loop(in_process_experiment(args))
+    return in_process_row(run.summary), [in_process_episode_row(e) for e in episodes]
 
 
 def run_graph_eval(args: argparse.Namespace) -> dict[str, Any]:
@@ -222,20 +224,25 @@ def run_graph_eval(args: argparse.Namespace) -> dict[str, Any]:
             temporary.cleanup()
     speed['machine speed after'] = measure_speed().describe()
     graph = summarize(episodes)
-    in_process = None if args.no_in_process else _in_process(args)
+    in_process, in_process_rows = (None, []) if args.no_in_process else _in_process(args)
     checks = goals(graph, in_process)
     table = comparison_table(graph, in_process)
     verdicts = '\n'.join(f'- {check.describe()}' for check in checks)
-    print(f'{table}\n\nGoals:\n{verdicts}', file=sys.stderr if args.json else sys.stdout, flush=True)
     rows = [e.as_row() for e in episodes]
+    paired = None if in_process is None else paired_gap(rows, in_process_rows)
+    by_seed = 'not run' if paired is None else '\n'.join(paired.describe())
+    print(f'{table}\n\nGoals:\n{verdicts}\n\nSeed by seed:\n{by_seed}', file=sys.stderr if args.json else sys.stdout,
+          flush=True)
     if args.page:
-        _write_page(args, table, verdicts, rows, speed)
+        _write_page(args, table, verdicts, by_seed, rows, speed)
     result: dict[str, Any] = {
         'episodes': args.episodes, 'seeds': [args.seed, args.seed + args.episodes - 1], 'model': args.model,
         'rate': args.rate, 'association': args.association, 'bags': str(args.out / 'bags') if args.out else None,
         'goals': {check.name: check.verdict.value for check in checks},
     }
-    full = {**result, 'graph': graph, 'in_process': in_process, 'per_episode': rows, **speed, **machine()}
+    result['paired'] = None if paired is None else {**asdict(paired), 'systematic': paired.systematic}
+    full = {**result, 'graph': graph, 'in_process': in_process, 'per_episode': rows,
+            'in_process_per_episode': in_process_rows, **speed, **machine()}
     if args.page:  # beside the page, everything: `dynoslam report --graph-eval FILE.json` renders section 4b
         stored = {key: value for key, value in full.items() if key != 'bags'}  # no path of this machine in the repo
         args.page.with_suffix('.json').write_text(json.dumps(stored, indent=1, default=str) + '\n')
@@ -251,7 +258,8 @@ def _short(value: object) -> str:
 
 
 def _write_page(
-    args: argparse.Namespace, table: str, verdicts: str, rows: list[dict[str, Any]], speed: dict[str, str]
+    args: argparse.Namespace, table: str, verdicts: str, by_seed: str, rows: list[dict[str, Any]],
+    speed: dict[str, str],
 ) -> None:
     columns = [k for k in rows[0] if k != 'cpu_s']
     nodes = sorted({n for r in rows for n in r['cpu_s']})
@@ -270,5 +278,6 @@ def _write_page(
         f'# Node graph against the in-process closed loop ({args.model}, {args.episodes} episodes)\n\n'
         f'Written by `{command}` on {time.strftime("%Y-%m-%d %H:%M")}; do not edit by hand. Real-time figures '
         'depend on the machine and its load.\n\n| setting | value |\n|---|---|\n'
-        f'{settings}\n\n{table}\n\n## Goals\n\n{verdicts}\n\n## Episodes\n\n' + '\n'.join(lines) + '\n'
+        f'{settings}\n\n{table}\n\n## Goals\n\n{verdicts}\n\n## Seed by seed\n\n{by_seed}\n\n## Episodes\n\n'
+        + '\n'.join(lines) + '\n'
     )
