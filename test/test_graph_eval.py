@@ -243,7 +243,7 @@ def test_seed_by_seed_pairs_outcomes_and_times_and_tests_the_sign_of_the_time_ga
     assert gap.time_to_goal_median == pytest.approx(0.0) and gap.time_to_goal_mean == pytest.approx(-0.4 / 3)
     assert gap.sign_p == 1.0 and not gap.systematic
     lines = gap.describe()
-    assert 'only in-process: 3' in lines[1] and 'no systematic gap' in lines[-1]
+    assert 'only in-process: 3' in lines[1] and 'no systematic gap' in lines[-1] and 'median +0.00 s' in lines[3]
 
     later = paired_gap([row(s, True, 6.0) for s in range(8)], [row(s, True, 5.0) for s in range(8)])
     assert later.later == 8 and later.sign_p == pytest.approx(2 / 256) and later.systematic

@@ -247,11 +247,16 @@ class PairedGap:
             f'- collision only in the graph: {listed(self.collision_only_graph)}; only in-process: '
             f'{listed(self.collision_only_in_process)}',
             f'- time to goal over the {both} seeds both reached, graph minus in-process: median '
-            f'{self.time_to_goal_median:+.2f} s, mean {self.time_to_goal_mean:+.2f} s; the graph later on '
+            f'{_signed(self.time_to_goal_median)} s, mean {_signed(self.time_to_goal_mean)} s; the graph later on '
             f'{self.later}, earlier on {self.earlier}, the same (within {SAME_TIME_S} s) on {self.same}',
             f'- sign test of later against earlier: p = {self.sign_p:.3g}: {verdict} '
             f'(at {SIGN_TEST_LEVEL:g}, two-sided)',
         ]
+
+
+def _signed(value: float) -> str:
+    """+0.00 for a difference that rounds to zero (not -0.00 for -2e-16)."""
+    return f'{round(value, 2) + 0.0:+.2f}'
 
 
 def paired_gap(graph: list[dict[str, object]], in_process: list[dict[str, object]]) -> PairedGap:
