@@ -283,8 +283,9 @@ def run_episode(
     # default) models it, and the plan starts from the pose carried over the queued commands with the forecasts
     # shifted as long, as the node does (dynoslam_planner.latency). The first command is a stop, as the graph's
     # simulator with a planner stands until the planner's first command. On seeds 6000-6049 with SLAM and the
-    # stochastic GAT (Dec 24): in-process 96 % success (collisions 2), the graph 98 % (1), fallbacks 1.00 and
-    # 0.78 per episode (docs/results/graph_eval.md); without ids 96 % (0) and 98 % (0).
+    # stochastic GAT (Dec 24): in-process 96 % success (collisions 2), the graph 98 % (1) in two runs, fallbacks
+    # 1.00 against 0.78 and 1.38 per episode (docs/results/graph_eval.md); without ids 96 % (0) against 98 and
+    # 100 % (0).
     planned: list[tuple[float, float]] = [(0.0, 0.0)] * config.command_delay_ticks
     distances, solve_times, fallbacks, path = [], [], 0, [np.array(scenario.robot_start[:2])]
     crowd, gaps = [], []
