@@ -28,6 +28,8 @@ of the scenario's 15) that reaches its goal without a collision at command delay
 1 s of each other. Measured on seeds 6000-6019 at d4c801f: 6004 (14 pedestrians, 5.0 / 5.2 / 5.5 / 5.7 s; at
 0a80b26 5.0 / 5.2 / 5.5 / 5.6 s, and `make run` reached it at 5.1 s in 3 of 3 runs); before it, 6000
 and 6001 collide or fail at some delay, 6002 (9 pedestrians) varies from 8.0 to 15.9 s, 6003 has 6 pedestrians.
+Re-checked on Dec 24, once the in-process loop planned around the node's pedestrians (``DynamicSlam.confirmed``):
+6004 4.8 / 5.0 / 5.3 / 5.4 s, 6000 and 6001 still collide at some delay, 6002 varies from 6.8 to 15.6 s.
 This is a choice of demonstration, not a figure: the rate over unselected held-out seeds is graph-eval's
 (docs/results/graph_eval.md).
 """
