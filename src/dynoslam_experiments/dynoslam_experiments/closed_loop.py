@@ -275,7 +275,7 @@ def run_episode(
     slam = DynamicSlam(config.backend, scenario.robot_start) if config.perception == 'slam' else None
     tracker = SweepTracker(association_view(sensors)) if config.association is Association.NONE else None
     dt = sim.tick_period_ns * 1e-9
-    histories = HistoryBuffer(HISTORY_LENGTH, dt)  # the motion_predictor node's histories of the estimates
+    histories = HistoryBuffer(HISTORY_LENGTH, dt)  # a learned forecaster's: the motion_predictor node's buffer
     observation, odometry = sim.observe(), None
     command = (0.0, 0.0)
     # The node graph plans from the estimate of the last tick and its command reaches the simulator a tick later
@@ -311,10 +311,10 @@ def run_episode(
             estimate = slam.update(step_input) if tracker is None else tracker.update(slam, step_input)
             pose, pedestrians = estimate.robot_pose, slam.confirmed(estimate)  # what the node publishes
         believed_at_goal |= bool(np.hypot(*(pose[:2] - scenario.robot_goal)) < sim.config.goal_radius)
-        histories.add(observation.time_ns, {p.pedestrian: p.position for p in pedestrians}, np.array(pose[:2]))
         if forecaster is None:
             obstacles = planner_obstacles(pedestrians, config, dt)
         else:
+            histories.add(observation.time_ns, {p.pedestrian: p.position for p in pedestrians}, np.array(pose[:2]))
             ids, history = histories.history(dt)
             obstacles = [] if history is None else forecaster(ids, history.positions, history.robot,
                                                                 config.planner.horizon)

@@ -195,7 +195,8 @@ def in_process_row(summary: ClosedLoopSummary) -> dict[str, object]:
 
 
 def in_process_episode_row(episode: ClosedLoopEpisode) -> dict[str, object]:
-    """One in-process episode with the keys ``paired_gap`` reads (as ``GraphEpisode.as_row``)."""
+    """One in-process episode for graph-eval's JSON: the keys ``paired_gap`` reads (seed, success, collision, time to
+    goal, as ``GraphEpisode.as_row``) and the minimum distance and fallbacks beside them."""
     return {'seed': episode.seed, 'success': episode.success, 'collision': episode.collision,
             'min_distance': episode.min_distance, 'time_to_goal': episode.time_to_goal, 'fallbacks': episode.fallbacks}
 
@@ -264,8 +265,8 @@ def paired_gap(graph: list[dict[str, object]], in_process: list[dict[str, object
     theirs = {int(row['seed']): row for row in in_process}
     pairs = [(row, theirs[int(row['seed'])]) for row in graph if int(row['seed']) in theirs]
 
-    def only(key: str, first: int) -> list[int]:
-        return [int(a['seed']) for a, b in pairs if bool((a, b)[first][key]) and not bool((a, b)[1 - first][key])]
+    def only(key: str, side: int) -> list[int]:  # side 0: the graph, 1: in-process
+        return [int(pair[0]['seed']) for pair in pairs if bool(pair[side][key]) and not bool(pair[1 - side][key])]
 
     differences = np.array([float(a['time_to_goal']) - float(b['time_to_goal']) for a, b in pairs
                             if a['success'] and b['success']])
