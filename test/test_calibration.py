@@ -17,6 +17,7 @@ from dynoslam_predictor.calibration import (
     FEATURES,
     IDEAL,
     LEVELS,
+    REGIONS_FIELD,
     CovarianceCalibration,
     FitConfig,
     ForecastErrors,
@@ -193,6 +194,7 @@ def test_card_round_trip(tmp_path: Path) -> None:
         shutil.copy(WEIGHTS_DIR / stem, tmp_path / stem)
     original = json.loads((tmp_path / 'gat.json').read_text())
     original.pop(CARD_FIELD, None)
+    original.pop(REGIONS_FIELD, None)  # the shipped card's regions are of the raw covariance
     (tmp_path / 'gat.json').write_text(json.dumps(original))
     write_to_card(tmp_path / 'gat.json', calibration)
     card = json.loads((tmp_path / 'gat.json').read_text())
@@ -252,7 +254,8 @@ def test_the_calibrate_command_records_a_reproducible_command_and_maps_methods(m
     monkeypatch.setattr('sys.argv', ['dynoslam', 'calibrate', '--data', 'sim', '--cache', '/elsewhere', '--save'])
     assert calibrate._command(None) == 'dynoslam calibrate --data sim --save'  # the cache changes nothing
     assert calibrate._seed_range('1980-1983') == [1980, 1981, 1982, 1983]
-    configs = {method: calibrate.fit_config(method) for method in calibrate.METHODS}
+    assert calibrate.METHODS[0] == 'none' and calibrate.fit_method(None, 'none') is None  # nothing is fitted
+    configs = {method: calibrate.fit_config(method) for method in calibrate.METHODS[1:]}
     assert [(c.axes, c.context) for c in configs.values()] == [(False, False), (True, False), (False, True),
                                                                 (True, True)]
 

@@ -12,8 +12,10 @@ from dynoslam_predictor.calibration import (
     IDEAL,
     LEVELS,
     NOMINAL_GRID,
+    REGION_COVERAGES,
     TOLERANCE,
     CovarianceCalibration,
+    CoverageRegions,
     ForecastErrors,
     StepScores,
     calibrated_covariances,
@@ -62,9 +64,17 @@ class HorizonResult:
     shape_after: RadiusShape
     reliability_before: np.ndarray  # (len(NOMINAL_GRID),) observed coverage of each nominal level
     reliability_after: np.ndarray
+    region_coverage: dict[int, float] | None = None
+    """k -> share of truths inside the conformal region of the k-sigma ideal coverage (None: no regions)."""
+    region_reliability: np.ndarray | None = None  # (len(REGION_COVERAGES),) observed coverage of each region
 
     def met(self) -> dict[int, bool]:
         return self.after.met()
+
+    def region_met(self) -> dict[int, bool]:
+        """Per level: the conformal region's coverage within TOLERANCE of the ideal ({} without regions)."""
+        shares = self.region_coverage or {}
+        return {k: abs(share - IDEAL[k]) <= TOLERANCE for k, share in shares.items()}
 
 
 @dataclass(frozen=True)
@@ -76,18 +86,25 @@ class CalibrationResult:
     horizons: tuple[HorizonResult, ...]
 
 
-def evaluate(name: str, test: ForecastErrors, calibration: CovarianceCalibration, steps: Mapping[str, int]
-             ) -> CalibrationResult:
-    """Before/after scores of ``calibration`` on the held-out ``test`` forecasts at ``steps`` (label -> step)."""
-    after = calibrated_covariances(test, calibration)
+def evaluate(name: str, test: ForecastErrors, calibration: CovarianceCalibration | None, steps: Mapping[str, int],
+             regions: CoverageRegions | None = None) -> CalibrationResult:
+    """Before/after scores of ``calibration`` (None: none, after = before) on the held-out ``test`` forecasts at
+    ``steps`` (label -> step), and the coverage of ``regions`` (fitted on the published covariance: the calibrated
+    one) on them."""
+    after = test.covariances if calibration is None else calibrated_covariances(test, calibration)
     horizons = []
     for label, step in steps.items():
         errors, covariances = test.errors[:, step - 1], test.covariances[:, step - 1]
         known = np.isfinite(errors).all(axis=1)
         e, raw, new = errors[known], covariances[known], after[known, step - 1]
         d2_raw, d2_new = squared_mahalanobis(e, raw), squared_mahalanobis(e, new)
+        region_coverage = region_reliability = None
+        if regions is not None:
+            region_coverage = {k: float(np.mean(d2_new <= regions.level_radius(step, k) ** 2)) for k in LEVELS}
+            region_reliability = np.array([np.mean(d2_new <= regions.radius(step, p) ** 2) for p in regions.coverages])
         horizons.append(HorizonResult(label, step, step_scores(e, raw), step_scores(e, new), radius_shape(d2_raw),
-                                      radius_shape(d2_new), reliability(d2_raw), reliability(d2_new)))
+                                      radius_shape(d2_new), reliability(d2_raw), reliability(d2_new),
+                                      region_coverage, region_reliability))
     return CalibrationResult(name, len(test.errors), tuple(horizons))
 
 
@@ -111,8 +128,18 @@ def mean_result(name: str, results: Sequence[CalibrationResult]) -> CalibrationR
                                       mean_shape([h.shape_before for h in rows]),
                                       mean_shape([h.shape_after for h in rows]),
                                       np.mean([h.reliability_before for h in rows], axis=0),
-                                      np.mean([h.reliability_after for h in rows], axis=0)))
+                                      np.mean([h.reliability_after for h in rows], axis=0),
+                                      _mean_regions([h.region_coverage for h in rows]),
+                                      None if any(h.region_reliability is None for h in rows)
+                                      else np.mean([h.region_reliability for h in rows], axis=0)))
     return CalibrationResult(name, sum(r.forecasts for r in results), tuple(horizons))
+
+
+def _mean_regions(items: list[dict[int, float] | None]) -> dict[int, float] | None:
+    """Fold mean of the regions' coverage per level (None if a fold has no regions)."""
+    if any(item is None for item in items):
+        return None
+    return {k: float(np.mean([item[k] for item in items])) for k in LEVELS}
 
 
 def _percent(value: float) -> str:
@@ -132,6 +159,36 @@ def goal_lines(result: CalibrationResult) -> list[str]:
                 f'- {k}{SIGMA} coverage at {horizon.label} within ±{100 * TOLERANCE:.0f} points of '
                 f'{_percent(IDEAL[k])}: {_percent(horizon.after.coverage[k])} → **{verdict(ok)}**'
             )
+    return lines
+
+
+def region_goal_lines(result: CalibrationResult) -> list[str]:
+    """One line per level and horizon: the conformal region's coverage, the ideal, the verdict ({} without)."""
+    lines = []
+    for horizon in result.horizons:
+        for k, ok in horizon.region_met().items():
+            lines.append(
+                f'- conformal region of {_percent(IDEAL[k])} ({k}{SIGMA}) at {horizon.label} within '
+                f'±{100 * TOLERANCE:.0f} points: {_percent(horizon.region_coverage[k])} → **{verdict(ok)}**'
+            )
+    return lines
+
+
+def region_table(results: Sequence[CalibrationResult], regions: Mapping[str, CoverageRegions]) -> list[str]:
+    """Markdown rows: per result and horizon, the conformal radius (its regions by ``regions[result.name]``, if
+    one was fitted for that set) and the coverage of its region at every level."""
+    levels = ' | '.join(f'{k}{SIGMA} ({_percent(IDEAL[k])})' for k in LEVELS)
+    lines = [f'| set | horizon | {levels} |', '|---' * (2 + len(LEVELS)) + '|']
+    for result in results:
+        fitted = regions.get(result.name)
+        for h in result.horizons:
+            if h.region_coverage is None:
+                continue
+            cells = []
+            for k in LEVELS:
+                radius = '' if fitted is None else f'radius {fitted.level_radius(h.step, k):.2f}: '
+                cells.append(f'{radius}{_percent(h.region_coverage[k])}')
+            lines.append(f'| {result.name} | {h.label} | {" | ".join(cells)} |')
     return lines
 
 
@@ -166,8 +223,10 @@ def shape_table(results: Sequence[CalibrationResult]) -> list[str]:
     return lines
 
 
-def reliability_figure(path, curves: Mapping[str, tuple[np.ndarray, np.ndarray]], title: str) -> None:
-    """Observed against nominal coverage over levels (NOMINAL_GRID), before (dashed) and after, per set."""
+def reliability_figure(path, curves: Mapping[str, tuple[np.ndarray, np.ndarray]], title: str,
+                       regions: Mapping[str, np.ndarray] | None = None) -> None:
+    """Observed against nominal coverage over levels (NOMINAL_GRID), before (dashed) and after, per set; with
+    ``regions`` (label -> observed coverage at REGION_COVERAGES) the conformal regions as markers."""
     import matplotlib
 
     matplotlib.use('Agg')
@@ -179,6 +238,9 @@ def reliability_figure(path, curves: Mapping[str, tuple[np.ndarray, np.ndarray]]
         color = f'C{number}'
         ax.plot(NOMINAL_GRID, before, '--', color=color, linewidth=1.5, label=f'{label}, before')
         ax.plot(NOMINAL_GRID, after, '-', color=color, linewidth=2.0, label=f'{label}, calibrated')
+        if regions is not None and regions.get(label) is not None:
+            ax.plot(REGION_COVERAGES, regions[label], 'o', color=color, markersize=5,
+                    label=f'{label}, conformal regions')
     for k in LEVELS:
         ax.axvline(IDEAL[k], color='0.85', linewidth=0.8, zorder=0)
         ax.text(IDEAL[k], 0.02, f' {k}{SIGMA}', color='0.4', fontsize=8)

@@ -216,14 +216,148 @@ def from_card(card: dict) -> CovarianceCalibration | None:
     return None if data is None else CovarianceCalibration.from_dict(data)
 
 
-def write_to_card(path, calibration: CovarianceCalibration) -> None:
-    """Set ``CARD_FIELD`` of the model card at ``path`` (every other field unchanged; the cards' layout)."""
+def write_to_card(path, calibration: CovarianceCalibration | None, regions: CoverageRegions | None = None) -> None:
+    """Set ``CARD_FIELD`` (None: remove it, the raw Monte-Carlo covariance is published) and ``REGIONS_FIELD``
+    (None: remove it) of the model card at ``path``; every other field unchanged, the cards' layout."""
     import json
     from pathlib import Path
 
     card = json.loads(Path(path).read_text())
-    card[CARD_FIELD] = calibration.to_dict()
+    for field, value in ((CARD_FIELD, calibration), (REGIONS_FIELD, regions)):
+        card.pop(field, None)
+        if value is not None:
+            card[field] = value.to_dict()
     Path(path).write_text(json.dumps(card, indent=1) + '\n')
+
+
+# --- split-conformal coverage regions ----------------------------------------------------------------------
+
+REGIONS_FIELD = 'coverage_regions'
+"""Key of the coverage regions in a model card (absent: only the published ellipses, no calibrated radii)."""
+REGIONS_FORMAT = 1
+REGION_COVERAGES = tuple(sorted({*IDEAL.values(), 0.5, 0.9, 0.95, 0.99}))
+"""Nominal coverages a card's regions are fitted at: the k-sigma ideals of LEVELS and the usual round levels a
+planner's chance constraint asks for; :meth:`CoverageRegions.radius` interpolates between them."""
+
+
+def gaussian_radius2(coverage: float | np.ndarray) -> float | np.ndarray:
+    """Squared Mahalanobis radius of the 2-D Gaussian ellipse of ``coverage`` (chi-square(2) quantile)."""
+    return -2.0 * np.log1p(-np.asarray(coverage, dtype=float))
+
+
+def conformal_quantile(d2: np.ndarray, coverage: float) -> float:
+    """Split-conformal quantile of scores ``d2`` (n,): the ceil((n + 1) p)-th smallest, so that a new exchangeable
+    forecast falls inside with probability >= p; ValueError when n is too small for p."""
+    d2 = np.sort(np.asarray(d2, dtype=float))
+    rank = math.ceil((len(d2) + 1) * coverage)
+    if not 0.0 < coverage < 1.0 or rank > len(d2):
+        raise ValueError(f'{len(d2)} forecasts cannot give a split-conformal {100 * coverage:g} % region')
+    return float(d2[rank - 1])
+
+
+@dataclass(frozen=True)
+class CoverageRegions:
+    """Calibrated regions of the published forecasts: per forecast step h and nominal coverage p, the radius
+    rho[h, p] such that {x : (x - mean)^T Sigma^-1 (x - mean) <= rho^2} holds the truth with probability p.
+
+    Why: one Gaussian ellipse per forecast cannot be right at every level when the normalised errors are
+    heavy-tailed, which they are (d²'s quantile ratios 6 and 20 at 2 s where a Gaussian gives 4 and 9, and the
+    context explains little of it: calibration_sim.md), so a planner that takes the k-sigma ellipse of the
+    published Sigma at face value is too cautious at 1 sigma and too bold at 3. Split conformal prediction
+    (the radius the ceil((n + 1) p)-th smallest d² of n calibration forecasts not used in training) gives a
+    region of the published mean and covariance's shape that covers p, at every p it is fitted at. For
+    Gaussian errors rho = sqrt(-2 ln(1 - p)): k at the k-sigma ideal.
+
+    The radii are relative to the covariance the predictor publishes: the card's ``CARD_FIELD`` calibration
+    applied (``calibrated``) or the raw Monte-Carlo second moment; loading checks the two agree.
+    """
+
+    coverages: tuple[float, ...]  # (C,) nominal coverages, increasing, in (0, 1)
+    radii: np.ndarray  # (T, C) [1] Mahalanobis radius per forecast step (1..T) and coverage
+    dt: float  # [s] the forecast step they were fitted at
+    calibrated: bool  # relative to the card's calibrated covariance (True) or the raw Monte-Carlo one (False)
+    provenance: Provenance | None = None
+
+    def __post_init__(self) -> None:
+        coverages = np.asarray(self.coverages, dtype=float)
+        if coverages.ndim != 1 or not len(coverages) or np.any(np.diff(coverages) <= 0.0) or coverages[0] <= 0.0 \
+                or coverages[-1] >= 1.0:
+            raise ValueError(f'coverages must increase within (0, 1), got {self.coverages}')
+        if self.radii.ndim != 2 or self.radii.shape[1] != len(coverages) or not len(self.radii):
+            raise ValueError(f'radii {self.radii.shape} must be (steps, {len(coverages)})')
+        if not (np.isfinite(self.radii).all() and np.all(self.radii > 0.0) and np.all(np.diff(self.radii) >= 0.0)):
+            raise ValueError('radii must be finite, positive and non-decreasing in the coverage')
+
+    @property
+    def steps(self) -> int:
+        return self.radii.shape[0]
+
+    def radius(self, step: int, coverage: float) -> float:
+        """rho [1] at forecast step ``step`` (1-based; past the last: the last step's) for nominal ``coverage``
+        between the first and last fitted one: rho² linear in the chi-square(2) quantile of the coverage between
+        fitted coverages (exact for Gaussian errors)."""
+        if step < 1:
+            raise ValueError(f'forecast steps start at 1, got {step}')
+        low, high = self.coverages[0], self.coverages[-1]
+        if not low <= coverage <= high:
+            raise ValueError(f'coverage {coverage} outside the fitted {low:.4f}..{high:.4f}')
+        row = self.radii[min(step, self.steps) - 1]
+        return float(np.sqrt(np.interp(gaussian_radius2(coverage), gaussian_radius2(np.array(self.coverages)),
+                                       row**2)))
+
+    def level_radius(self, step: int, level: int) -> float:
+        """rho of the ``level``-sigma ideal coverage (IDEAL[level]) at ``step``."""
+        return self.radius(step, IDEAL[level])
+
+    def to_dict(self) -> dict:
+        """JSON-able form (the model card's ``REGIONS_FIELD``)."""
+        return {
+            'format': REGIONS_FORMAT,
+            'method': 'split-conformal Mahalanobis radius per forecast step (dynoslam_predictor.calibration)',
+            'dt': self.dt,
+            'calibrated': self.calibrated,
+            'coverages': list(self.coverages),
+            'radii': self.radii.tolist(),
+            'provenance': None if self.provenance is None else asdict(self.provenance),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> CoverageRegions:
+        """Inverse of ``to_dict``."""
+        if data.get('format') != REGIONS_FORMAT:
+            raise ValueError(f'unknown coverage regions format {data.get("format")!r}')
+        provenance = data.get('provenance')
+        return cls(tuple(float(c) for c in data['coverages']), np.asarray(data['radii'], dtype=float),
+                   float(data['dt']), bool(data['calibrated']),
+                   None if provenance is None else Provenance(**provenance))
+
+
+def regions_from_card(card: dict) -> CoverageRegions | None:
+    """The card's coverage regions, or None; ValueError if they were fitted on another covariance than the one
+    the card's predictor publishes (with / without its ``CARD_FIELD`` calibration)."""
+    data = card.get(REGIONS_FIELD)
+    if data is None:
+        return None
+    regions = CoverageRegions.from_dict(data)
+    if regions.calibrated != (card.get(CARD_FIELD) is not None):
+        state = 'calibrated' if regions.calibrated else 'raw'
+        raise ValueError(f'the card\'s coverage regions were fitted on the {state} covariance, which it does not '
+                         'publish: re-run `dynoslam calibrate --save`')
+    return regions
+
+
+def fit_regions(errors: ForecastErrors, covariances: np.ndarray, calibrated: bool,
+                coverages: tuple[float, ...] = REGION_COVERAGES, provenance: Provenance | None = None
+                ) -> CoverageRegions:
+    """Split-conformal radii per step of ``errors``' forecasts under the published ``covariances`` (M, T, 2, 2):
+    calibration data, never the data the regions are scored on."""
+    radii = []
+    for step in range(1, errors.errors.shape[1] + 1):
+        e, cov = errors.errors[:, step - 1], covariances[:, step - 1]
+        known = np.isfinite(e).all(axis=1) & np.isfinite(cov).all(axis=(1, 2))
+        d2 = squared_mahalanobis(e[known], cov[known])
+        radii.append([math.sqrt(conformal_quantile(d2, p)) for p in coverages])
+    return CoverageRegions(tuple(coverages), np.array(radii), errors.dt, calibrated, provenance)
 
 
 # --- forecast errors and scores --------------------------------------------------------------------------

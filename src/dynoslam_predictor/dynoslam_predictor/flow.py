@@ -41,10 +41,18 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from dynoslam_common.models import ModelName
+from dynoslam_predictor.calibration import CoverageRegions
 from dynoslam_predictor.evaluation import WindowSource
 from dynoslam_predictor.features import Frames, Pairs, SceneState, state_from_positions
 from dynoslam_predictor.interface import ForecastBatch, History
-from dynoslam_predictor.models import WEIGHTS_DIR, GatPredictor, check_dt, forecast_from_samples, history_past
+from dynoslam_predictor.models import (
+    WEIGHTS_DIR,
+    GatPredictor,
+    check_dt,
+    checked_regions,
+    forecast_from_samples,
+    history_past,
+)
 from dynoslam_predictor.network import MotionNet, NetConfig, rollout
 from dynoslam_predictor.provenance import (
     deterministic_torch,
@@ -211,6 +219,7 @@ class FlowPredictor:
         self.euler_steps = euler_steps or net.config.euler_steps
         self.temperature = net.config.temperature
         self.gat = GatPredictor(net.encoder, dt)  # the base rollout, in the GAT's fast numpy engine
+        self.regions: CoverageRegions | None = None  # the card's conformal radii of the published covariance
 
     def _conditioned(self, history: History) -> Conditioned:
         past = history_past(history, self.net.encoder.config.features.history)[None]
@@ -416,7 +425,9 @@ def flow_predictor_from_state(card: dict, state_dict: dict) -> FlowPredictor:
     """Rebuild the flow predictor from its model card (``network``: the encoder, ``flow``: the head) and weights."""
     net = FlowNet(MotionNet(NetConfig.from_dict(card['network'])), FlowConfig.from_dict(card['flow']))
     net.load_state_dict(state_dict)
-    return FlowPredictor(net, card['dt'], card['num_samples'])
+    predictor = FlowPredictor(net, card['dt'], card['num_samples'])
+    predictor.regions = checked_regions(card)
+    return predictor
 
 
 ENCODER_STEM = 'gat'

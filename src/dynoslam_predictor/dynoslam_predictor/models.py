@@ -10,7 +10,7 @@ import numpy as np
 import torch
 
 from dynoslam_common.models import ModelName
-from dynoslam_predictor.calibration import CovarianceCalibration, from_card
+from dynoslam_predictor.calibration import CovarianceCalibration, CoverageRegions, from_card, regions_from_card
 from dynoslam_predictor.cvm import CvmPredictor
 from dynoslam_predictor.features import SceneState, state_from_positions
 from dynoslam_predictor.inference import NumpyRollout, TorchRollout
@@ -79,6 +79,7 @@ class LearnedPredictor:
         if calibration is not None:
             check_dt(calibration.dt, dt, 'the covariance calibration')
         self.calibration = calibration  # applied to the Monte-Carlo covariance; None: the raw second moment
+        self.regions: CoverageRegions | None = None  # the card's conformal radii of the published covariance
         self.workers = workers  # threads the Monte-Carlo copies are shared among (inference.parallel_chunks)
         self._engine: NumpyRollout | None = None
         self._torch_engine: TorchRollout | None = None
@@ -191,7 +192,16 @@ def predictor_from_state(
                      sampling.correlation)
     if stochastic:
         predictor.name = ModelName(f'{kind.name}_stochastic')
+        predictor.regions = checked_regions(card)
     return predictor
+
+
+def checked_regions(card: dict) -> CoverageRegions | None:
+    """The card's coverage regions (``calibration.regions_from_card``), their dt checked against the card's."""
+    regions = regions_from_card(card)
+    if regions is not None:
+        check_dt(regions.dt, card['dt'], 'the coverage regions')
+    return regions
 
 
 def load_predictor(

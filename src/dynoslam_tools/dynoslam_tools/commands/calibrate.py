@@ -1,5 +1,6 @@
-"""``dynoslam calibrate``: fit the stochastic predictor's covariance calibration on validation forecasts, store it
-in the model card(s), and score it before/after on held-out forecasts (pages, reliability diagram).
+"""``dynoslam calibrate``: fit the stochastic predictor's covariance calibration and its split-conformal coverage
+regions on validation forecasts, store them in the model card(s), and score them before/after on held-out
+forecasts (pages, reliability diagram).
 
 Simulated (``--data sim``): calibration on generated episodes of the card's validation seeds
 (``data.val_seeds``), test on held-out seeds (>= HELD_OUT_FIRST_SEED). ETH/UCY (``--data ethucy``): per
@@ -23,9 +24,12 @@ from dynoslam_tools.arguments import parse_seed_ranges as _seed_range
 HELP = "fit the stochastic predictor's covariance calibration (model card) and score it on held-out data"
 SIM_STEPS = {'1.0s': 10, '2.0s': 20}  # dt 0.1 s
 ETHUCY_STEPS = {'1.2s': 3, '2.0s': 5, '4.8s': 12}  # dt 0.4 s: 1 s is not on the grid, 1.2 s is the next step
-METHODS = ('scale', 'axes', 'context', 'axes+context')
-"""'scale': one factor per step; 'axes': per step one factor per ellipse axis; 'context': one factor per step times
-the log-linear context scale; 'axes+context': both (``calibration.FitConfig``)."""
+METHODS = ('none', 'scale', 'axes', 'context', 'axes+context')
+"""'none': the raw Monte-Carlo covariance is published (only the coverage regions are fitted); 'scale': one
+factor per step; 'axes': per step one factor per ellipse axis; 'context': one factor per step times the log-linear
+context scale; 'axes+context': both (``calibration.FitConfig``)."""
+MODELS = ('gat_stochastic', 'mlp_stochastic', 'gat_flow')
+"""The sampled predictors; the flow's covariance has no calibration method (``--method none``), only regions."""
 DEFAULT_METHOD = {'sim': 'axes+context', 'ethucy': 'axes'}
 """Chosen by the comparison on the pages (docs/results/calibration_*.md): on simulated held-out episodes the
 context brings the NLL and the coverage closest; across ETH/UCY scenes the context scale learnt on the other
@@ -33,24 +37,41 @@ scenes does not transfer (NLL at 2 s 1.5 without it, 4.1 with it) and the axes a
 
 
 def fit_config(method: str):
-    """The ``FitConfig`` of a method of METHODS."""
+    """The ``FitConfig`` of a method of METHODS other than 'none'."""
     from dynoslam_predictor.calibration import FitConfig
 
     return FitConfig(context='context' in method, axes='axes' in method)
 
 
+def fit_method(errors, method: str, provenance=None):
+    """The covariance calibration ``method`` fits on ``errors`` (None for 'none')."""
+    from dynoslam_predictor.calibration import fit
+
+    return None if method == 'none' else fit(errors, fit_config(method), provenance)
+
+
+def fit_published_regions(errors, calibration, provenance):
+    """Split-conformal regions of the covariance published with ``calibration`` (None: the raw one)."""
+    from dynoslam_predictor.calibration import calibrated_covariances, fit_regions
+
+    published = errors.covariances if calibration is None else calibrated_covariances(errors, calibration)
+    return fit_regions(errors, published, calibration is not None, provenance=provenance)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``dynoslam calibrate``."""
-    parser.add_argument('--model', choices=('gat_stochastic', 'mlp_stochastic'), default='gat_stochastic')
+    parser.add_argument('--model', choices=MODELS, default='gat_stochastic')
     parser.add_argument('--data', choices=('sim', 'ethucy'), default='sim')
     parser.add_argument('--weights', type=Path, default=None, help='sim: weights directory (default: shipped)')
-    parser.add_argument('--episodes', type=positive_int, default=30,
-                        help="sim: calibration episodes, the first of the card's data.val_seeds")
+    parser.add_argument('--episodes', type=positive_int, default=None,
+                        help="sim: calibration episodes, the first of the card's data.val_seeds (default: all; "
+                             'the regions\' coverage varies from episode to episode, so every one helps)')
     parser.add_argument('--test-first-seed', type=int, default=HELD_OUT_FIRST_SEED, help='sim: first test seed')
     parser.add_argument('--test-episodes', type=positive_int, default=30, help='sim: held-out test episodes')
     parser.add_argument('--samples', type=positive_int, default=32, help='Monte-Carlo samples (the service default)')
     parser.add_argument('--method', choices=METHODS, default=None,
-                        help='what is fitted (default: axes+context on sim, axes on ethucy)')
+                        help='the covariance calibration fitted (default: axes+context on sim, axes on ethucy, '
+                             'none for gat_flow); the coverage regions are fitted on the covariance it gives')
     parser.add_argument('--compare', action='store_true', help='also score every other method (a table on the page)')
     parser.add_argument('--ethucy-data', type=Path, default=None, help='ETH/UCY directory (default $DYNOSLAM_ETHUCY)')
     parser.add_argument('--folds', nargs='+', default=None, help='ETH/UCY folds (default: all five)')
@@ -58,7 +79,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--test-stride', type=positive_int, default=3, help='ETH/UCY: every n-th test window')
     parser.add_argument('--workers', type=positive_int, default=1, help='sim: episode processes')
     parser.add_argument('--cache', type=Path, default=None, help='keep/reuse forecast errors here (outside the repo)')
-    parser.add_argument('--save', action='store_true', help='write the calibration into the model card(s)')
+    parser.add_argument('--save', action='store_true',
+                        help='write the calibration (none: remove it) and the regions into the model card(s)')
     parser.add_argument('--write', dest='page', type=Path, default=None, help='markdown page of the scores')
     parser.add_argument('--figure', type=Path, default=None, help='reliability diagram (PNG)')
     parser.add_argument('--json', action='store_true')
@@ -75,7 +97,7 @@ def _sim(args: argparse.Namespace) -> tuple[list, list[str], dict]:
     from dynoslam_common.models import ModelName
     from dynoslam_experiments.calibration_report import evaluate
     from dynoslam_experiments.forecast_calibration import simulated_errors
-    from dynoslam_predictor.calibration import Provenance, fit, write_to_card
+    from dynoslam_predictor.calibration import Provenance, write_to_card
     from dynoslam_predictor.models import WEIGHTS_DIR
     from dynoslam_predictor.provenance import git_state
 
@@ -85,9 +107,10 @@ def _sim(args: argparse.Namespace) -> tuple[list, list[str], dict]:
     card_path = directory / f'{ModelName.parse(args.model).network}.json'
     card = json.loads(card_path.read_text())
     validation = _seed_range(card['data']['val_seeds'])
-    if args.episodes > len(validation):
-        raise SystemExit(f'the card has {len(validation)} validation seeds, not {args.episodes}')
-    seeds = validation[: args.episodes]
+    count = len(validation) if args.episodes is None else args.episodes
+    if count > len(validation):
+        raise SystemExit(f'the card has {len(validation)} validation seeds, not {count}')
+    seeds = validation[:count]
     if args.test_first_seed < HELD_OUT_FIRST_SEED:
         raise SystemExit(f'test seeds must be held out (>= {HELD_OUT_FIRST_SEED})')
     test_seeds = list(range(args.test_first_seed, args.test_first_seed + args.test_episodes))
@@ -98,17 +121,19 @@ def _sim(args: argparse.Namespace) -> tuple[list, list[str], dict]:
     provenance = Provenance('simulated (backend estimates, full sensing, every 2nd step)',
                             f'{seeds[0]}-{seeds[-1]}', _command(args), git.commit, args.samples,
                             len(calibration_errors.errors), git.dirty)
-    calibration = fit(calibration_errors, fit_config(args.method), provenance)
+    calibration = fit_method(calibration_errors, args.method, provenance)
+    regions = fit_published_regions(calibration_errors, calibration, provenance)
     if args.save:
-        write_to_card(card_path, calibration)
+        write_to_card(card_path, calibration, regions)
     print(f'[calibrate] test: held-out seeds {test_seeds[0]}-{test_seeds[-1]}', file=sys.stderr)
     test = simulated_errors(args.model, test_seeds, args.samples, weights=args.weights, workers=args.workers,
                             cache=cache)
     name = f'seeds {test_seeds[0]}-{test_seeds[-1]}'
-    result = evaluate(name, test, calibration, SIM_STEPS)
+    result = evaluate(name, test, calibration, SIM_STEPS, regions)
+    args.regions = {name: regions}
     if args.compare:
-        args.comparison = [(method, evaluate(name, test, fit(calibration_errors, fit_config(method)), SIM_STEPS))
-                           for method in METHODS]
+        args.comparison = [(method, evaluate(name, test, fit_method(calibration_errors, method), SIM_STEPS))
+                           for method in _methods(args)]
     notes = [
         f'Calibration data: validation seeds {seeds[0]}-{seeds[-1]} of the card (`data.val_seeds` '
         f'{card["data"]["val_seeds"]}), {len(calibration_errors.errors)} pedestrian forecasts; test data: held-out '
@@ -116,13 +141,15 @@ def _sim(args: argparse.Namespace) -> tuple[list, list[str], dict]:
         '(`dataset.generate_episode`), run through the backend online (CVM prior, full sensing); the forecaster '
         'input cut at every 2nd step as the SLAM forecaster cuts it; every track with a known true future.',
     ]
-    return [result], notes, {'card': str(card_path), 'calibration': calibration.to_dict()}
+    return [result], notes, {'card': str(card_path), 'calibration': None if calibration is None else
+                             calibration.to_dict(), 'regions': regions.to_dict()}
 
 
 def _ethucy(args: argparse.Namespace) -> tuple[list, list[str], dict]:
+    from dynoslam_common.models import ModelName
     from dynoslam_experiments.calibration_report import evaluate, mean_result
     from dynoslam_experiments.forecast_calibration import scene_errors, uncalibrated
-    from dynoslam_predictor.calibration import ForecastErrors, Provenance, fit, write_to_card
+    from dynoslam_predictor.calibration import ForecastErrors, Provenance, write_to_card
     from dynoslam_predictor.ethucy import DT, FOLDS, default_data_dir, load_files, weights_dir
     from dynoslam_predictor.models import load_predictor
     from dynoslam_predictor.provenance import git_state
@@ -151,17 +178,19 @@ def _ethucy(args: argparse.Namespace) -> tuple[list, list[str], dict]:
         provenance = Provenance(f'ETH/UCY fold {fold}, val files (one window in {args.stride})', ', '.join(spec.val),
                                 _command(args), git.commit, args.samples, len(calibration_errors.errors),
                                 git.dirty)
-        calibration = fit(calibration_errors, fit_config(args.method), provenance)
-        card_path = weights_dir(fold) / 'gat.json' if args.model == 'gat_stochastic' else weights_dir(fold) / 'mlp.json'
+        calibration = fit_method(calibration_errors, args.method, provenance)
+        regions = fit_published_regions(calibration_errors, calibration, provenance)
+        card_path = weights_dir(fold) / f'{ModelName.parse(args.model).network}.json'
         if args.save:
-            write_to_card(card_path, calibration)
+            write_to_card(card_path, calibration, regions)
         saved[fold] = str(card_path)
+        args.regions[fold] = regions
         test = errors('test', spec.test, args.test_stride)
-        results.append(evaluate(fold, test, calibration, ETHUCY_STEPS))
+        results.append(evaluate(fold, test, calibration, ETHUCY_STEPS, regions))
         if args.compare:
-            for method in METHODS:
+            for method in _methods(args):
                 per_method.setdefault(method, []).append(
-                    evaluate(fold, test, fit(calibration_errors, fit_config(method)), ETHUCY_STEPS))
+                    evaluate(fold, test, fit_method(calibration_errors, method), ETHUCY_STEPS))
         notes.append(f'{fold}: calibrated on {len(calibration_errors.errors)} forecasts of {", ".join(spec.val)} '
                      f'(one window in {args.stride}); tested on {len(test.errors)} of {", ".join(spec.test)} '
                      f'(one window in {args.test_stride}).')
@@ -178,38 +207,66 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     import torch
 
     from dynoslam_common.records import to_json
-    from dynoslam_experiments.calibration_report import goal_lines, reliability_figure, shape_table, table
+    from dynoslam_experiments.calibration_report import (
+        goal_lines,
+        region_goal_lines,
+        reliability_figure,
+        shape_table,
+        table,
+    )
 
     torch.set_num_threads(1)
     load = os.getloadavg()[0]
-    args.method = args.method or DEFAULT_METHOD[args.data]
-    args.comparison = []
+    args.method = args.method or ('none' if args.model == 'gat_flow' else DEFAULT_METHOD[args.data])
+    if args.model == 'gat_flow' and args.method != 'none':
+        raise SystemExit("gat_flow's covariance has no calibration method: use --method none (regions only)")
+    args.comparison, args.regions = [], {}
     results, notes, extra = (_sim if args.data == 'sim' else _ethucy)(args)
     headline = results[-1]
     met = all(all(h.met().values()) for h in headline.horizons)
+    regions_met = regions_verdict(headline)
     if args.figure is not None:
         args.figure.parent.mkdir(parents=True, exist_ok=True)
         curves = {h.label: (h.reliability_before, h.reliability_after) for h in headline.horizons}
         data = f'simulated, {headline.name}' if args.data == 'sim' else 'ETH/UCY, mean over folds'
-        reliability_figure(args.figure, curves, f'{args.model} ({data})')
+        reliability_figure(args.figure, curves, f'{args.model} ({data})',
+                           {h.label: h.region_reliability for h in headline.horizons})
     if args.page is not None:
         args.page.parent.mkdir(parents=True, exist_ok=True)
         args.page.write_text(_page(args, results, notes, met, load))
     summary = {
-        'model': args.model, 'data': args.data, 'met': met,
-        'horizons': to_json({h.label: {'before': h.before, 'after': h.after} for h in headline.horizons}),
+        'model': args.model, 'data': args.data, 'met': met, 'regions_met': regions_met,
+        'horizons': to_json({h.label: {'before': h.before, 'after': h.after, 'regions': h.region_coverage}
+                             for h in headline.horizons}),
         **({} if args.json else {'table': '\n'.join(table(results))}),
     }
     if args.json:
         summary['extra'] = extra
     else:
-        print('\n'.join([*table(results), '', *shape_table(results), '', *goal_lines(headline)]), file=sys.stderr)
+        print('\n'.join([*table(results), '', *shape_table(results), '', *goal_lines(headline), '',
+                         *region_goal_lines(headline)]), file=sys.stderr)
     return summary
 
 
+def regions_verdict(result) -> bool:
+    """Whether ``result``'s conformal regions meet every level at every horizon (False without regions)."""
+    return all(h.region_coverage is not None and all(h.region_met().values()) for h in result.horizons)
+
+
+def _methods(args: argparse.Namespace) -> tuple[str, ...]:
+    """The methods ``--compare`` scores: those the model's covariance admits."""
+    return ('none',) if args.model == 'gat_flow' else METHODS
+
+
 def _page(args, results: list, notes: list[str], met: bool, load: float) -> str:
-    from dynoslam_experiments.calibration_report import goal_lines, shape_table, table
-    from dynoslam_predictor.calibration import TOLERANCE
+    from dynoslam_experiments.calibration_report import (
+        goal_lines,
+        region_goal_lines,
+        region_table,
+        shape_table,
+        table,
+    )
+    from dynoslam_predictor.calibration import REGION_COVERAGES, TOLERANCE
 
     headline = results[-1]
     data = 'simulated held-out episodes' if args.data == 'sim' else 'ETH/UCY (leave-one-scene-out, mean over folds)'
@@ -240,12 +297,32 @@ def _page(args, results: list, notes: list[str], met: bool, load: float) -> str:
         '',
         *shape_table(results),
         figure,
+        '## Conformal coverage regions (split-conformal radius of the published ellipse, per step)',
+        '',
+        'Per forecast step and nominal coverage p, the radius rho of the region (x - mean)^T Sigma^-1 (x - mean) '
+        '<= rho^2 of the published mean and covariance (the calibration method\'s): the ceil((n + 1) p)-th smallest '
+        'd² of the n calibration forecasts (`calibration.fit_regions`), stored in the card\'s `coverage_regions` '
+        f'with `--save` (p = {", ".join(f"{100 * c:.2f} %" for c in REGION_COVERAGES)}; '
+        '`CoverageRegions.radius(step, p)` between them). A Gaussian has rho = 1, 2, 3 at the 1-, 2- and 3-sigma '
+        'ideals. '
+        'Coverage of each region on the held-out forecasts:',
+        '',
+        *region_table(results, args.regions),
+        '',
         *_comparison(args),
         f'## Goals ({headline.name}: within ±{100 * TOLERANCE:.0f} points of the Gaussian ideal)',
         '',
+        'The published ellipses (k sigma of the covariance):',
+        '',
         *goal_lines(headline),
         '',
-        f'All levels at all horizons: **{"met" if met else "not met"}**.',
+        f'All levels at all horizons, ellipses: **{"met" if met else "not met"}**.',
+        '',
+        'The conformal regions of the same coverages:',
+        '',
+        *region_goal_lines(headline),
+        '',
+        f'All levels at all horizons, conformal regions: **{"met" if regions_verdict(headline) else "not met"}**.',
         '',
     ]
     return '\n'.join(lines)
