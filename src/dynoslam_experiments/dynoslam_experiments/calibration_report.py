@@ -86,6 +86,31 @@ class CalibrationResult:
     horizons: tuple[HorizonResult, ...]
 
 
+@dataclass(frozen=True)
+class CalibrationRun:
+    """What ``dynoslam calibrate --write FILE.md`` stores beside its page (FILE.json), the report's input."""
+
+    command: str
+    model: str  # 'gat_stochastic', 'mlp_stochastic' or 'gat_flow'
+    data: str  # 'sim' or 'ethucy'
+    method: str  # the covariance calibration published ('none': the raw Monte-Carlo covariance)
+    results: tuple[CalibrationResult, ...]  # per held-out set; the last decides (sim: the seeds; ETH/UCY: the mean)
+
+    @property
+    def headline(self) -> CalibrationResult:
+        return self.results[-1]
+
+
+def load_calibration_run(path) -> CalibrationRun:
+    """A ``CalibrationRun`` from the FILE.json ``dynoslam calibrate --write FILE.md`` wrote."""
+    import json
+    from pathlib import Path
+
+    from dynoslam_common.records import from_json
+
+    return from_json(CalibrationRun, json.loads(Path(path).read_text()))
+
+
 def evaluate(name: str, test: ForecastErrors, calibration: CovarianceCalibration | None, steps: Mapping[str, int],
              regions: CoverageRegions | None = None) -> CalibrationResult:
     """Before/after scores of ``calibration`` (None: none, after = before) on the held-out ``test`` forecasts at

@@ -81,7 +81,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--cache', type=Path, default=None, help='keep/reuse forecast errors here (outside the repo)')
     parser.add_argument('--save', action='store_true',
                         help='write the calibration (none: remove it) and the regions into the model card(s)')
-    parser.add_argument('--write', dest='page', type=Path, default=None, help='markdown page of the scores')
+    parser.add_argument('--write', dest='page', type=Path, default=None,
+                        help='markdown page of the scores (and FILE.json beside it: the report\'s --calibration-eval)')
     parser.add_argument('--figure', type=Path, default=None, help='reliability diagram (PNG)')
     parser.add_argument('--json', action='store_true')
 
@@ -208,6 +209,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     from dynoslam_common.records import to_json
     from dynoslam_experiments.calibration_report import (
+        CalibrationRun,
         goal_lines,
         region_goal_lines,
         reliability_figure,
@@ -234,6 +236,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.page is not None:
         args.page.parent.mkdir(parents=True, exist_ok=True)
         args.page.write_text(_page(args, results, notes, met, load))
+        run = CalibrationRun(_command(args), args.model, args.data, args.method, tuple(results))
+        args.page.with_suffix('.json').write_text(json.dumps(to_json(run), indent=1) + '\n')
     summary = {
         'model': args.model, 'data': args.data, 'met': met, 'regions_met': regions_met,
         'horizons': to_json({h.label: {'before': h.before, 'after': h.after, 'regions': h.region_coverage}
