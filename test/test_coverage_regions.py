@@ -130,3 +130,33 @@ def test_the_command_verdict_needs_regions_at_every_horizon() -> None:
     steps = {'0.1s': 1, '0.3s': 3}
     assert regions_verdict(evaluate('x', heavy_tailed(rng, 3000), None, steps, regions))
     assert not regions_verdict(evaluate('x', data, None, steps))  # no regions: not met
+
+
+def test_the_report_decides_the_regions_goals_from_the_calibrate_json(tmp_path: Path) -> None:
+    from dynoslam_common.records import to_json
+    from dynoslam_experiments.calibration_report import CalibrationRun, load_calibration_run
+    from dynoslam_experiments.report_calibration import calibration_goal_checks, calibration_section
+
+    rng = np.random.default_rng(5)
+    data = heavy_tailed(rng, 4000)
+    regions = fit_regions(data, data.covariances, calibrated=False)
+    steps = {'0.1s': 1, '0.3s': 3}
+    good = evaluate('seeds 1-2', heavy_tailed(rng, 4000), None, steps, regions)
+    shrunk = CoverageRegions(REGION_COVERAGES, regions.radii * 0.6, DT, False)
+    run = CalibrationRun('dynoslam calibrate --method none', 'gat_stochastic', 'sim', 'none',
+                         (evaluate('seeds 1-2', data, None, steps, shrunk), good))  # the last decides
+    path = tmp_path / 'calibration_sim.json'
+    path.write_text(json.dumps(to_json(run)))
+    loaded = load_calibration_run(path)
+    assert loaded.headline.horizons[1].region_coverage == good.horizons[1].region_coverage
+    checks = calibration_goal_checks([loaded])
+    assert len(checks) == 6 and all(check.met for check in checks)  # 3 levels x 2 horizons, all within 3 points
+    assert checks[0].measured == f'{100 * good.horizons[0].region_coverage[1]:.1f} %'
+    bad = CalibrationRun('c', 'gat_flow', 'sim', 'none', (evaluate('seeds 1-2', data, None, steps, shrunk),))
+    assert [c.met for c in calibration_goal_checks([bad])][:2] == [False, False]
+    none = CalibrationRun('c', 'gat_flow', 'sim', 'none', (evaluate('seeds 1-2', data, None, steps),))
+    assert {c.measured for c in calibration_goal_checks([none])} == {'not run'}
+    section = calibration_section([loaded, bad])
+    assert section[0].startswith('## 3c') and '`dynoslam calibrate --method none`' in section[2]
+    rows = [line for line in '\n'.join(section).splitlines() if line.startswith('| `')]
+    assert len(rows) == 4  # two runs x two horizons

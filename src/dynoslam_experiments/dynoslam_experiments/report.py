@@ -20,6 +20,7 @@ from typing import Any
 
 from dynoslam_common.parallel import add_engine_arguments, engine_config
 from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
+from dynoslam_experiments.calibration_report import load_calibration_run
 from dynoslam_experiments.report_forecasts import load_forecast_run
 from dynoslam_experiments.report_page import headline, model_cards, render
 from dynoslam_experiments.report_references import Method
@@ -98,6 +99,7 @@ def run_report(settings: ReportSettings, reuse: ReportResults | None = None) -> 
         graph_eval=None if settings.graph_eval is None else json.loads(settings.graph_eval.read_text()),
         tracking=[load_tracking_run(path) for path in settings.tracking_eval] or None,
         forecasts=[load_forecast_run(path) for path in settings.forecast_eval] or None,
+        calibration=[load_calibration_run(path) for path in settings.calibration_eval] or None,
         wall_time_s={**times, 'total': sum(times.values()) if reuse is not None else time.monotonic() - started},
         figures=list(figures),
         written=written,
@@ -152,6 +154,9 @@ def add_report_arguments(parser: argparse.ArgumentParser) -> None:
                         help='section 1b from `dynoslam evaluate --prior cvm [--forecaster M] --protocol online '
                         '--write FILE.md` (its FILE.json), one per forecaster (CVM\'s too) and sensing: the forecasts '
                         'of the graph\'s default pipeline, every forecaster on the same estimates, and the goals')
+    parser.add_argument('--calibration-eval', type=Path, nargs='+', default=[], metavar='FILE.json',
+                        help='section 3c from `dynoslam calibrate --write FILE.md` (its FILE.json), one per model and '
+                        'data: the coverage of the split-conformal regions on held-out forecasts, and their goals')
     parser.add_argument('--sections', nargs='*', choices=SECTIONS, default=list(SECTIONS),
                         help='the sections to run (none with --reuse: only re-render, e.g. after a new --graph-eval)')
     parser.add_argument('--reuse', type=Path, metavar='RESULTS.json',
@@ -184,13 +189,14 @@ def run_report_command(args: argparse.Namespace) -> dict[str, Any]:
         graph_eval=args.graph_eval,
         tracking_eval=tuple(args.tracking_eval),
         forecast_eval=tuple(args.forecast_eval),
+        calibration_eval=tuple(args.calibration_eval),
         methods=tuple(Method(m) for m in args.methods),
     )
     if reuse is not None:  # the reused sections' settings; what this run decides: sections, inputs, outputs
         settings = replace(reuse.settings, out=settings.out, readme=settings.readme, data=settings.data,
                            workers=settings.workers, engine=settings.engine, sections=settings.sections,
                            graph_eval=settings.graph_eval, tracking_eval=settings.tracking_eval,
-                           forecast_eval=settings.forecast_eval,
+                           forecast_eval=settings.forecast_eval, calibration_eval=settings.calibration_eval,
                            methods=settings.methods)
     results = run_report(settings, reuse)
     print('\n'.join(headline(results)))

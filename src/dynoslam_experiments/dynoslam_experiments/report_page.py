@@ -589,6 +589,10 @@ def goal_checks(results: ReportResults) -> list[GoalCheck]:
         from dynoslam_experiments.report_forecasts import forecast_goal_checks
 
         checks += forecast_goal_checks(results.forecasts)
+    if results.calibration:
+        from dynoslam_experiments.report_calibration import calibration_goal_checks
+
+        checks += calibration_goal_checks(results.calibration)
     return checks
 
 
@@ -707,7 +711,8 @@ def discussion(results: ReportResults) -> list[str]:
 def _input_options(settings: ReportSettings) -> str:
     """The command line's inputs that other commands wrote (graph-eval, tracking and forecast pages' JSON)."""
     parts = [] if settings.graph_eval is None else [f'--graph-eval {settings.graph_eval}']
-    for option, paths in (('--tracking-eval', settings.tracking_eval), ('--forecast-eval', settings.forecast_eval)):
+    for option, paths in (('--tracking-eval', settings.tracking_eval), ('--forecast-eval', settings.forecast_eval),
+                          ('--calibration-eval', settings.calibration_eval)):
         if paths:
             parts.append(f'{option} {" ".join(str(path) for path in paths)}')
     return ''.join(f' {part}' for part in parts)
@@ -908,6 +913,10 @@ def render(results: ReportResults, figures: Sequence[FigureFile], cards: Sequenc
             _nees_table(results),
             '',
         ]
+    if results.calibration:
+        from dynoslam_experiments.report_calibration import calibration_section
+
+        parts += calibration_section(results.calibration)
     parts += ['## 3b. Offline forecasts of the shipped models on the test split (their model cards)', '',
               *_card_sources(cards), '', '### From true histories', '', _card_table(cards, 'test'), '']
     if any('test_estimated' in card.splits for card in cards):

@@ -25,6 +25,7 @@ from dynoslam_common.metrics import Percentiles
 from dynoslam_common.parallel import LOCAL, EngineConfig
 from dynoslam_common.records import NOT_STORED, from_json, to_json
 from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
+from dynoslam_experiments.calibration_report import CalibrationRun
 from dynoslam_experiments.report_references import Method
 from dynoslam_experiments.run_results import BackendRun, ClosedLoopRun
 from dynoslam_experiments.runs import (
@@ -146,6 +147,7 @@ class ReportSettings:
     graph_eval: Path | None = None  # the JSON of ``dynoslam graph-eval --write FILE.md`` (FILE.json): section 4b
     tracking_eval: tuple[Path, ...] = ()  # JSONs of ``dynoslam evaluate --association none --write FILE.md``: 2b
     forecast_eval: tuple[Path, ...] = ()  # JSONs of ``dynoslam evaluate --prior cvm --forecaster M --write F.md``: 1b
+    calibration_eval: tuple[Path, ...] = ()  # JSONs of ``dynoslam calibrate --write FILE.md``: section 3c
     methods: tuple[Method, ...] = TABLE_METHODS
     """The motion priors and forecasters the backend and closed-loop sections run (``--methods``); with ``--reuse``
     the others' rows come from the earlier run, so a model is added without re-running the rest."""
@@ -246,6 +248,7 @@ class ReportResults:
     graph_eval: dict[str, Any] | None = None  # ``dynoslam graph-eval``'s result (graph_scoring's row format)
     tracking: list[BackendRun] | None = None  # ``dynoslam evaluate --association none`` runs (section 2b)
     forecasts: list[BackendRun] | None = None  # ``dynoslam evaluate --prior cvm --forecaster M`` runs (section 1b)
+    calibration: list[CalibrationRun] | None = None  # ``dynoslam calibrate`` runs: coverage regions (section 3c)
     wall_time_s: dict[str, float] = field(default_factory=dict)  # per part, and 'total'
     figures: list[FigureFile] = field(default_factory=list)  # written by the figures section (kept for --reuse)
     written: dict[Section, str] = field(default_factory=dict)  # when each section that ran was run (UTC)

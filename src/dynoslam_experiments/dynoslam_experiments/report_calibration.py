@@ -1,0 +1,69 @@
+"""The report's coverage-regions section: the split-conformal regions of the published forecasts, from the JSON
+``dynoslam calibrate --write FILE.md`` writes beside its page (FILE.json), one per model and data.
+
+Pure: typed runs in, Markdown out; the goals' verdicts are computed here from the numbers (within
+``GOALS.coverage_tolerance`` of the Gaussian ideal, the coverage goal's tolerance).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from dynoslam_common.metrics import IDEAL_COVERAGE, SIGMA_LEVELS
+from dynoslam_experiments.calibration_report import CalibrationRun
+from dynoslam_experiments.report_page import GoalCheck, _table
+from dynoslam_experiments.report_references import GOALS
+
+DATA_LABELS = {'sim': 'simulated held-out episodes', 'ethucy': 'ETH/UCY, mean over the leave-one-scene-out folds'}
+
+
+def _where(run: CalibrationRun) -> str:
+    return f'{run.model}, {DATA_LABELS.get(run.data, run.data)} ({run.headline.name})'
+
+
+def calibration_goal_checks(runs: Sequence[CalibrationRun]) -> list[GoalCheck]:
+    """Per run, level and horizon of its headline set: the conformal region's coverage within the tolerance of
+    the level's Gaussian ideal (not run where the run fitted no regions)."""
+    checks = []
+    tolerance = GOALS.coverage_tolerance
+    for run in runs:
+        for horizon in run.headline.horizons:
+            for level in SIGMA_LEVELS:
+                ideal = IDEAL_COVERAGE[level]
+                goal = (f'{_where(run)}: conformal region of {100 * ideal:.1f} % ({level}σ), {horizon.label}, '
+                        f'coverage = {100 * ideal:.1f} ± {100 * tolerance:.0f} %')
+                if horizon.region_coverage is None:
+                    checks.append(GoalCheck(goal, 'not run', None))
+                    continue
+                share = horizon.region_coverage[level]
+                checks.append(GoalCheck(goal, f'{100 * share:.1f} %', abs(share - ideal) <= tolerance))
+    return checks
+
+
+def calibration_section(runs: Sequence[CalibrationRun]) -> list[str]:
+    """Section 3c: per run and horizon, the published ellipses' and the conformal regions' coverage."""
+    header = ['model', 'data (held-out set)', 'horizon',
+              *(f'{k}σ ellipse / region ({100 * IDEAL_COVERAGE[k]:.1f} %)' for k in SIGMA_LEVELS)]
+    rows = []
+    for run in runs:
+        for horizon in run.headline.horizons:
+            cells = []
+            for level in SIGMA_LEVELS:
+                region = '–' if horizon.region_coverage is None else f'{100 * horizon.region_coverage[level]:.1f} %'
+                cells.append(f'{100 * horizon.after.coverage[level]:.1f} % / {region}')
+            rows.append([f'`{run.model}`', f'{DATA_LABELS.get(run.data, run.data)} ({run.headline.name})',
+                         horizon.label, *cells])
+    commands = '; '.join(f'`{run.command}`' for run in runs)
+    return [
+        '## 3c. Coverage regions (split conformal, the published mean and covariance)',
+        '',
+        'One Gaussian ellipse per forecast is too wide at 1σ and too narrow at 3σ when the normalised errors are '
+        'heavy-tailed (the d² shape on the calibration pages). Each model card also carries, per forecast step and '
+        'nominal coverage, the split-conformal radius of the published ellipse fitted on validation forecasts '
+        '(`calibration.CoverageRegions`, the card\'s `coverage_regions`; a planner asks '
+        '`predictor.regions.radius(step, p)` for its chance constraint). Coverage on held-out forecasts, the '
+        f'ellipse of the published covariance / the region of the same nominal coverage. Written by {commands}.',
+        '',
+        _table(header, rows),
+        '',
+    ]
