@@ -160,3 +160,12 @@ def test_the_report_decides_the_regions_goals_from_the_calibrate_json(tmp_path: 
     assert section[0].startswith('## 3c') and '`dynoslam calibrate --method none`' in section[2]
     rows = [line for line in '\n'.join(section).splitlines() if line.startswith('| `')]
     assert len(rows) == 4  # two runs x two horizons
+
+
+def test_the_flow_forecasts_errors_are_cut_from_its_encoders_history() -> None:
+    """``dynoslam calibrate --model gat_flow``: the flow head reads the history of the GAT it is conditioned on."""
+    from dynoslam_experiments.forecast_calibration import episode_errors
+
+    errors = episode_errors(6000, 'gat_flow', None, 4, 20)
+    assert len(errors.errors) > 0 and errors.past.shape[1:] == (6, 2) and errors.num_samples == 4
+    assert np.isfinite(errors.covariances).all()

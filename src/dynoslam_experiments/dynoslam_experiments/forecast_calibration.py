@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from dynoslam_common.parallel import imap_episodes
 from dynoslam_predictor.calibration import ForecastErrors, nearest_distances
+from dynoslam_predictor.histories import history_length
 from dynoslam_predictor.interface import History, Predictor, Trajectories
 from dynoslam_sim.sensors import SensorConfig
 
@@ -44,7 +45,7 @@ def episode_errors(seed: int, model: str, weights: Path | None, samples: int, ho
 
     logging.getLogger('dynoslam_planner').setLevel(logging.ERROR)
     predictor = uncalibrated(load_predictor(model, weights))
-    history_steps = predictor.net.config.features.history
+    history_steps = history_length(predictor) - 1  # the flow head's: its frozen GAT's
     agents, detections = generate_episode(seed)
     with tempfile.TemporaryDirectory() as directory:
         for name, table in (('agents', agents), ('detections', detections)):
