@@ -189,3 +189,32 @@ def test_forecast_workers_reach_the_rollout_and_a_bad_count_is_refused(ros_conte
         node.destroy_node()
     with pytest.raises(ValueError, match='forecast_workers must be >= 1, got 0'):
         MotionPredictorNode(context=ros_context, parameter_overrides=[Parameter('forecast_workers', value=0)])
+
+
+def test_the_node_latches_the_models_coverage_regions_for_late_subscribers(ros_context, spin_until) -> None:
+    """``predictions/coverage_regions``: the card's radii for the stochastic GAT (a subscriber that joins after
+    the node published still gets them: transient local), an empty message for CVM."""
+    from dynoslam_common.qos import latched
+    from dynoslam_msgs.msg import CoverageRegions
+    from dynoslam_predictor.models import load_predictor
+
+    card = load_predictor('gat_stochastic').regions
+    for model, expected in (('gat_stochastic', card), ('cvm', None)):
+        node = MotionPredictorNode(context=ros_context, parameter_overrides=[Parameter('model', value=model)])
+        probe = Node('regions_probe', context=ros_context)
+        received: list[CoverageRegions] = []
+        probe.create_subscription(CoverageRegions, 'predictions/coverage_regions', received.append, latched())
+        try:
+            assert spin_until([node, probe], lambda received=received: len(received) == 1)
+            message = received[0]
+            assert message.model == model
+            if expected is None:
+                assert len(message.coverages) == 0 and len(message.radii) == 0
+                continue
+            assert message.steps == expected.steps and list(message.coverages) == list(expected.coverages)
+            radii = np.array(message.radii).reshape(message.steps, len(message.coverages))
+            np.testing.assert_array_equal(radii, expected.radii)
+            assert message.dt == pytest.approx(0.1) and message.num_samples == 32
+        finally:
+            node.destroy_node()
+            probe.destroy_node()

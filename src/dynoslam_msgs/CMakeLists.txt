@@ -15,6 +15,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/PredictionArray.msg"
   "msg/AgentHistory.msg"
   "msg/PlannerStatus.msg"
+  "msg/CoverageRegions.msg"
   "srv/Predict.srv"
   DEPENDENCIES std_msgs geometry_msgs
 )

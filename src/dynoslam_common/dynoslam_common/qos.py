@@ -25,6 +25,15 @@ def reliable(depth: int) -> QoSProfile:
     )
 
 
+def latched() -> QoSProfile:
+    """Reliable, transient local, the last message kept: what a late subscriber must still receive once (a
+    model's metadata, published when it is loaded)."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
+
+
 def best_effort(depth: int) -> QoSProfile:
     """Best-effort, volatile, keep the last ``depth`` messages."""
     return QoSProfile(

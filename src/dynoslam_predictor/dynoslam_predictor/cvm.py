@@ -26,6 +26,7 @@ class CvmPredictor:
     """Constant velocity; with ``acceleration_density`` q > 0 the covariance of a white-acceleration CV model."""
 
     name = ModelName.CVM
+    regions = None  # no fitted coverage regions: its covariance is the model's, not calibrated on data
 
     def __init__(self, velocity_steps: int = 1, acceleration_density: float = 0.0) -> None:
         self.velocity_steps = velocity_steps

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from dynoslam_common.forecasts import PedestrianForecast
+
+if TYPE_CHECKING:
+    from dynoslam_predictor.calibration import CoverageRegions
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / 'weights'
 """The shipped weights and model cards (the ETH/UCY folds' in its ``ethucy_<fold>`` directories)."""
@@ -60,6 +63,7 @@ class Predictor(Protocol):
     """A motion model: CVM, MLP, GAT or stochastic GAT."""
 
     name: str
+    regions: CoverageRegions | None  # split-conformal radii of its published covariance (the card's), or None
 
     def predict(self, history: History, horizon: int, num_samples: int = 0, seed: int = 0) -> ForecastBatch:
         """Forecast ``horizon`` steps of ``history.dt``; ``num_samples`` > 0 asks for Monte-Carlo samples."""

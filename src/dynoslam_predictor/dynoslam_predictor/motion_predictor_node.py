@@ -20,6 +20,10 @@
   are built after the predictions are published, and while forecasts are degraded at most every 0.5 s.
 * Serves ``predict`` (``dynoslam_msgs/srv/Predict``): forecasts of the histories in the request; a bad
   request gets ``success = false`` and the reason, never an exception.
+* Publishes the model's split-conformal coverage regions once, latched, on ``predictions/coverage_regions``
+  (``dynoslam_msgs/CoverageRegions``: per step and nominal coverage the Mahalanobis radius of the published
+  ellipse that covers it; empty for a model without them): a planner that needs a calibrated p-region reads it
+  instead of assuming the Gaussian radius.
 
 The model is the ``model`` parameter (weights read with ``torch.load(weights_only=True)``); when it fails
 the node answers with CVM and logs a warning (:mod:`dynoslam_predictor.service`).
@@ -46,15 +50,15 @@ from dynoslam_common.padding import padded
 from dynoslam_common.parameters import declare_defaults
 from dynoslam_common.prediction_messages import prediction_markers, predictions_message
 from dynoslam_common.publisher_watch_hook import watch_publishers
-from dynoslam_common.qos import STEP_QOS, AnyPublisherSubscription, publisher_events, reliable
+from dynoslam_common.qos import STEP_QOS, AnyPublisherSubscription, latched, publisher_events, reliable
 from dynoslam_common.readiness_hook import announce_when_matched
 from dynoslam_common.ros_time import from_stamp
 from dynoslam_common.throttle import CauseThrottle, cause_of
-from dynoslam_msgs.msg import AgentStateArray, PredictionArray
+from dynoslam_msgs.msg import AgentStateArray, CoverageRegions, PredictionArray
 from dynoslam_msgs.srv import Predict
 from dynoslam_predictor.deadline import DeadlineConfig, SamplePolicy, skip_stale
 from dynoslam_predictor.histories import HistoryBuffer, history_length
-from dynoslam_predictor.interface import History
+from dynoslam_predictor.interface import History, Predictor
 from dynoslam_predictor.service import ForecastService, ServiceConfig, make_predictor, use_torch_threads
 
 OUTPUT_DEPTH = 100  # steps held back at start-up at most, and the outputs' history depth
@@ -84,6 +88,20 @@ def request_history(request: Predict.Request) -> tuple[list[int], History] | str
     length = max(len(t) for t in tracks)
     robot_history = padded([robot], length)[0] if len(robot) >= 2 and np.isfinite(robot).all() else None
     return [int(h.id) for h in request.histories], History(padded(tracks, length), request.dt, robot_history)
+
+
+def regions_message(predictor: Predictor, stamp) -> CoverageRegions:
+    """The model's coverage regions as the latched ``predictions/coverage_regions`` message (empty: none)."""
+    message = CoverageRegions(model=str(predictor.name))
+    message.header.stamp = stamp
+    message.header.frame_id = 'map'
+    regions = predictor.regions
+    if regions is not None:
+        message.dt, message.steps = regions.dt, regions.steps
+        message.num_samples = 0 if regions.provenance is None else regions.provenance.num_samples
+        message.coverages = [float(c) for c in regions.coverages]
+        message.radii = regions.radii.ravel().tolist()
+    return message
 
 
 class MotionPredictorNode(Node):
@@ -124,6 +142,8 @@ class MotionPredictorNode(Node):
             p['publish_after_subscribers'], p['publish_timeout'], OUTPUT_DEPTH, self.get_logger().warning,
         )
         self.create_timer(CHECK_PERIOD_S, self.outbox.check, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.regions_publisher = self.create_publisher(CoverageRegions, 'predictions/coverage_regions', latched())
+        self.regions_publisher.publish(regions_message(self.core.predictor, self.get_clock().now().to_msg()))
         logger = self.get_logger()
         self.inputs = [  # estimates from anyone: reliable, or best-effort once a best-effort publisher appears
             AnyPublisherSubscription(self, kind, topic, callback, STEP_QOS.depth, logger.error, logger.warning)
