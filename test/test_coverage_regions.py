@@ -135,7 +135,11 @@ def test_the_command_verdict_needs_regions_at_every_horizon() -> None:
 def test_the_report_decides_the_regions_goals_from_the_calibrate_json(tmp_path: Path) -> None:
     from dynoslam_common.records import to_json
     from dynoslam_experiments.calibration_report import CalibrationRun, load_calibration_run
-    from dynoslam_experiments.report_calibration import calibration_goal_checks, calibration_section
+    from dynoslam_experiments.report_calibration import (
+        calibration_goal_checks,
+        calibration_headline,
+        calibration_section,
+    )
 
     rng = np.random.default_rng(5)
     data = heavy_tailed(rng, 4000)
@@ -160,6 +164,8 @@ def test_the_report_decides_the_regions_goals_from_the_calibrate_json(tmp_path: 
     assert section[0].startswith('## 3c') and '`dynoslam calibrate --method none`' in section[2]
     rows = [line for line in '\n'.join(section).splitlines() if line.startswith('| `')]
     assert len(rows) == 4  # two runs x two horizons
+    lines = calibration_headline([loaded, bad, none])  # the run without regions has no line
+    assert len(lines) == 2 and lines[0].endswith(': yes).') and lines[1].endswith(': no).')
 
 
 def test_the_flow_forecasts_errors_are_cut_from_its_encoders_history() -> None:

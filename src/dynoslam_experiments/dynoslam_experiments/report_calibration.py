@@ -67,3 +67,23 @@ def calibration_section(runs: Sequence[CalibrationRun]) -> list[str]:
         _table(header, rows),
         '',
     ]
+
+
+def calibration_headline(runs: Sequence[CalibrationRun]) -> list[str]:
+    """One README line per run: at its last horizon, the published ellipses' and the conformal regions' coverage
+    at every level, with the regions' verdict (every level and horizon of the run within the tolerance)."""
+    lines = []
+    for run in runs:
+        last = run.headline.horizons[-1]
+        if last.region_coverage is None:
+            continue
+        met = all(check.met for check in calibration_goal_checks([run]))
+        ellipses = ' / '.join(f'{100 * last.after.coverage[k]:.1f}' for k in SIGMA_LEVELS)
+        regions = ' / '.join(f'{100 * last.region_coverage[k]:.1f}' for k in SIGMA_LEVELS)
+        ideal = ' / '.join(f'{100 * IDEAL_COVERAGE[k]:.1f}' for k in SIGMA_LEVELS)
+        lines.append(
+            f'- Coverage at {last.label}, `{run.model}`, {DATA_LABELS.get(run.data, run.data)}: 1σ / 2σ / 3σ ellipses '
+            f'{ellipses} %, split-conformal regions {regions} % (ideal {ideal} %; regions within '
+            f'±{100 * GOALS.coverage_tolerance:.0f} points at every level and horizon: {"yes" if met else "no"}).'
+        )
+    return lines

@@ -784,6 +784,10 @@ def headline(results: ReportResults) -> list[str]:
         line = forecast_headline(results.forecasts)
         lines += [] if line is None else [line]
     lines += [] if (line := _ethucy_headline(results)) is None else [line]
+    if results.calibration:
+        from dynoslam_experiments.report_calibration import calibration_headline
+
+        lines += calibration_headline(results.calibration)
     table = closed_loop_table(results, 'slam', GOAL_CROWD)
     checks = closed_loop_goals(results)
     if table is not None and checks:

@@ -283,10 +283,12 @@ def _page(args, results: list, notes: list[str], met: bool, load: float) -> str:
         '',
         *notes,
         '',
-        f'Calibration method `{args.method}` (`dynoslam_predictor.calibration`): per forecast step, the Monte-Carlo '
-        'covariance\'s eigenvalues scaled by one factor (`scale`), or one per ellipse axis (`axes`), times (with '
-        '`context`) a log-linear function of the forecast\'s context (spread, nearest neighbour, speed, known '
-        f'history, heading change). {args.samples} samples per forecast.',
+        f'Calibration method `{args.method}` (`dynoslam_predictor.calibration`)'
+        + (': none, the raw Monte-Carlo covariance is published and only the coverage regions below are fitted; '
+           'the other methods' if args.method == 'none' else '; the methods')
+        + ' scale, per forecast step, the Monte-Carlo covariance\'s eigenvalues by one factor (`scale`), or one per '
+        'ellipse axis (`axes`), times (with `context`) a log-linear function of the forecast\'s context (spread, '
+        f'nearest neighbour, speed, known history, heading change). {args.samples} samples per forecast.',
         '',
         '## Coverage, NLL and energy score (before → after)',
         '',
