@@ -136,6 +136,7 @@ def test_the_report_decides_the_regions_goals_from_the_calibrate_json(tmp_path: 
     from dynoslam_common.records import to_json
     from dynoslam_experiments.calibration_report import CalibrationRun, load_calibration_run
     from dynoslam_experiments.report_calibration import (
+        calibration_discussion,
         calibration_goal_checks,
         calibration_headline,
         calibration_section,
@@ -166,6 +167,9 @@ def test_the_report_decides_the_regions_goals_from_the_calibrate_json(tmp_path: 
     assert len(rows) == 4  # two runs x two horizons
     lines = calibration_headline([loaded, bad, none])  # the run without regions has no line
     assert len(lines) == 2 and lines[0].endswith(': yes).') and lines[1].endswith(': no).')
+    (text,) = calibration_discussion([loaded, bad, none])  # the run without regions is in neither list
+    assert 'every level within ±3 points for gat_stochastic' in text and 'they do not for gat_flow' in text
+    assert calibration_discussion([none]) == []
 
 
 def test_the_flow_forecasts_errors_are_cut_from_its_encoders_history() -> None:

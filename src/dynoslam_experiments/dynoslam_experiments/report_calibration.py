@@ -14,6 +14,7 @@ from dynoslam_experiments.calibration_report import CalibrationRun
 from dynoslam_experiments.report_page import GoalCheck, _table
 from dynoslam_experiments.report_references import GOALS
 
+HEADLINE_HORIZON = '2.0s'  # the horizon the README line quotes: the issue's 2 s, on both data
 DATA_LABELS = {'sim': 'simulated held-out episodes', 'ethucy': 'ETH/UCY, mean over the leave-one-scene-out folds'}
 
 
@@ -70,11 +71,12 @@ def calibration_section(runs: Sequence[CalibrationRun]) -> list[str]:
 
 
 def calibration_headline(runs: Sequence[CalibrationRun]) -> list[str]:
-    """One README line per run: at its last horizon, the published ellipses' and the conformal regions' coverage
-    at every level, with the regions' verdict (every level and horizon of the run within the tolerance)."""
+    """One README line per run: at 2 s (else its last horizon), the published ellipses' and the conformal regions'
+    coverage at every level, with the regions' verdict (every level and horizon of the run within the
+    tolerance)."""
     lines = []
     for run in runs:
-        last = run.headline.horizons[-1]
+        last = next((h for h in run.headline.horizons if h.label == HEADLINE_HORIZON), run.headline.horizons[-1])
         if last.region_coverage is None:
             continue
         met = all(check.met for check in calibration_goal_checks([run]))
@@ -87,3 +89,25 @@ def calibration_headline(runs: Sequence[CalibrationRun]) -> list[str]:
             f'±{100 * GOALS.coverage_tolerance:.0f} points at every level and horizon: {"yes" if met else "no"}).'
         )
     return lines
+
+
+def calibration_discussion(runs: Sequence[CalibrationRun]) -> list[str]:
+    """One discussion line: which runs' conformal regions meet every level (and which do not), from the goals."""
+    met, missed, across_scenes = [], [], False
+    for run in runs:
+        checks = [check for check in calibration_goal_checks([run]) if check.met is not None]
+        if checks:
+            ok = all(check.met for check in checks)
+            (met if ok else missed).append(_where(run))
+            across_scenes |= not ok and run.data == 'ethucy'
+
+    if not (met or missed):
+        return []
+    text = '- **Coverage regions (3c).** Split-conformal regions of the published ellipses'
+    if met:
+        text += f' cover every level within ±{100 * GOALS.coverage_tolerance:.0f} points for ' + '; '.join(met)
+    if missed:
+        text += ('; they do not' if met else ' miss some level') + ' for ' + '; '.join(missed)
+        if across_scenes:
+            text += ' (each fold\'s regions fitted on the other scenes, whose errors differ from the held-out one\'s)'
+    return [text + '.']

@@ -700,6 +700,10 @@ def discussion(results: ReportResults) -> list[str]:
                 f'the true positions: calibrated (within ±{100 * GOALS.coverage_tolerance:.0f} points) '
                 f'{_levels_phrase(calibrated)}. The paper gives no calibration.'
             )
+    if results.calibration:
+        from dynoslam_experiments.report_calibration import calibration_discussion
+
+        lines += calibration_discussion(results.calibration)
     lines.append(
         "- **Windowed protocol with learned priors: not run.** The windowed solver is the paper's protocol with its "
         'own CV factor; a learned prior needs forecasts from estimates, which only the online run provides without '
@@ -917,15 +921,15 @@ def render(results: ReportResults, figures: Sequence[FigureFile], cards: Sequenc
             _nees_table(results),
             '',
         ]
-    if results.calibration:
-        from dynoslam_experiments.report_calibration import calibration_section
-
-        parts += calibration_section(results.calibration)
     parts += ['## 3b. Offline forecasts of the shipped models on the test split (their model cards)', '',
               *_card_sources(cards), '', '### From true histories', '', _card_table(cards, 'test'), '']
     if any('test_estimated' in card.splits for card in cards):
         parts += ["### From the backend's estimates (windows cut as the online forecaster sees them)", '',
                   _card_table(cards, 'test_estimated'), '']
+    if results.calibration:
+        from dynoslam_experiments.report_calibration import calibration_section
+
+        parts += calibration_section(results.calibration)
     if results.closed_loop is not None:
         parts += [
             '## 4. Closed loop on held-out seeds',
