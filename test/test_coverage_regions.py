@@ -179,3 +179,26 @@ def test_the_flow_forecasts_errors_are_cut_from_its_encoders_history() -> None:
     errors = episode_errors(6000, 'gat_flow', None, 4, 20)
     assert len(errors.errors) > 0 and errors.past.shape[1:] == (6, 2) and errors.num_samples == 4
     assert np.isfinite(errors.covariances).all()
+
+
+def test_degraded_test_sensing_is_a_separate_cache_entry_and_is_not_saved(tmp_path, monkeypatch) -> None:
+    """``--test-sensing degraded`` scores the full-sensing fit on other detections: its errors are cached apart,
+    and ``--save`` with it is refused (the card's command must reproduce the page of its own fit)."""
+    from dynoslam_experiments import forecast_calibration
+    from dynoslam_tools.commands import calibrate
+
+    degraded = calibrate.test_sensing('degraded')
+    assert degraded.miss_probability == 0.3 and degraded.field_of_view == pytest.approx(2.0 * math.pi / 3.0)
+    assert calibrate.test_sensing('full') == forecast_calibration.FULL_SENSING
+    calls = []
+    monkeypatch.setattr(forecast_calibration, 'episode_errors', lambda *a: calls.append(a) or heavy_tailed(
+        np.random.default_rng(0), 10))
+    monkeypatch.setattr(forecast_calibration, '_cache_key', lambda model, weights: 'key')
+    for sensors in (forecast_calibration.FULL_SENSING, degraded, degraded):
+        forecast_calibration._cached_episode(7, 'gat_stochastic', None, 4, 3, tmp_path, sensors)
+    assert len(calls) == 2 and calls[1][-1] == degraded  # the second degraded call is read from the cache
+    assert len(list(tmp_path.glob('*.npz'))) == 2
+    parser = __import__('argparse').ArgumentParser()
+    calibrate.add_arguments(parser)
+    with pytest.raises(SystemExit, match='--test-sensing full'):
+        calibrate.run(parser.parse_args(['--test-sensing', 'degraded', '--save']))

@@ -29,6 +29,9 @@ from dynoslam_predictor.histories import history_length
 from dynoslam_predictor.interface import History, Predictor, Trajectories
 from dynoslam_sim.sensors import SensorConfig
 
+FULL_SENSING = SensorConfig()
+"""The sensing the regions and calibrations are fitted under (360°, no misses): the graph's default."""
+
 
 def uncalibrated(predictor: Predictor) -> Predictor:
     """``predictor`` with its covariance calibration switched off (the raw Monte-Carlo covariance)."""
@@ -37,8 +40,10 @@ def uncalibrated(predictor: Predictor) -> Predictor:
     return predictor
 
 
-def episode_errors(seed: int, model: str, weights: Path | None, samples: int, horizon: int) -> ForecastErrors:
-    """Errors of ``model``'s uncalibrated forecasts over one generated episode (backend estimates as input)."""
+def episode_errors(seed: int, model: str, weights: Path | None, samples: int, horizon: int,
+                   sensors: SensorConfig = FULL_SENSING) -> ForecastErrors:
+    """Errors of ``model``'s uncalibrated forecasts over one generated episode (backend estimates as input, the
+    detections re-sampled by ``sensors``)."""
     from dynoslam_experiments.dataset import episode_path, generate_episode, load_recording
     from dynoslam_experiments.estimated import ExtractionConfig, episode_windows
     from dynoslam_predictor.models import load_predictor
@@ -52,7 +57,7 @@ def episode_errors(seed: int, model: str, weights: Path | None, samples: int, ho
             path = episode_path(Path(directory), name, seed)
             path.parent.mkdir(parents=True)
             pq.write_table(table, path)
-        recording = load_recording(Path(directory), seed, SensorConfig())
+        recording = load_recording(Path(directory), seed, sensors)
     config = ExtractionConfig(history=history_steps, horizon=horizon, dt=predictor.dt)
     parts = []
     for number, (past, future, robot) in enumerate(episode_windows(recording, config)):
@@ -67,14 +72,14 @@ def episode_errors(seed: int, model: str, weights: Path | None, samples: int, ho
 
 def simulated_errors(
     model: str, seeds: Sequence[int], samples: int, horizon: int = 20, weights: Path | None = None,
-    workers: int = 1, cache: Path | None = None,
+    workers: int = 1, cache: Path | None = None, sensors: SensorConfig = FULL_SENSING,
 ) -> ForecastErrors:
     """Errors of ``model``'s uncalibrated forecasts over the generated episodes ``seeds`` (progress on stderr).
 
     With ``cache`` (a directory outside the repository) each episode's errors are kept there and reused.
     """
     job = functools.partial(_cached_episode, model=model, weights=weights, samples=samples, horizon=horizon,
-                            cache=cache)
+                            cache=cache, sensors=sensors)
     parts = []
     for part in tqdm(imap_episodes(job, seeds, workers), total=len(seeds), desc='episodes', file=sys.stderr):
         parts.append(part)
@@ -82,13 +87,15 @@ def simulated_errors(
     return replace(merged, source=f'simulated seeds {_ranges(seeds)}')
 
 
-def _cached_episode(seed: int, model: str, weights: Path | None, samples: int, horizon: int, cache: Path | None):
+def _cached_episode(seed: int, model: str, weights: Path | None, samples: int, horizon: int, cache: Path | None,
+                    sensors: SensorConfig = FULL_SENSING):
     if cache is None:
-        return episode_errors(seed, model, weights, samples, horizon)
-    path = cache / f'{model}_{samples}_{horizon}_{_cache_key(model, weights)}_{seed:05d}.npz'
+        return episode_errors(seed, model, weights, samples, horizon, sensors)
+    sensing = '' if sensors == FULL_SENSING else '_' + hashlib.sha256(repr(sensors).encode()).hexdigest()[:8]
+    path = cache / f'{model}_{samples}_{horizon}_{_cache_key(model, weights)}{sensing}_{seed:05d}.npz'
     if path.is_file():
         return ForecastErrors.load(path)
-    errors = episode_errors(seed, model, weights, samples, horizon)
+    errors = episode_errors(seed, model, weights, samples, horizon, sensors)
     path.parent.mkdir(parents=True, exist_ok=True)
     errors.save(path)
     return errors

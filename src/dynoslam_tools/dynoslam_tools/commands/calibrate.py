@@ -14,6 +14,7 @@ import argparse
 import json
 import shlex
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +69,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              'the regions\' coverage varies from episode to episode, so every one helps)')
     parser.add_argument('--test-first-seed', type=int, default=HELD_OUT_FIRST_SEED, help='sim: first test seed')
     parser.add_argument('--test-episodes', type=positive_int, default=30, help='sim: held-out test episodes')
+    parser.add_argument('--test-sensing', choices=('full', 'degraded'), default='full',
+                        help='sim: the held-out episodes\' sensing (the fit is always on full sensing): degraded is '
+                             'the report\'s 120° field of view with 30 %% misses')
     parser.add_argument('--samples', type=positive_int, default=32, help='Monte-Carlo samples (the service default)')
     parser.add_argument('--method', choices=METHODS, default=None,
                         help='the covariance calibration fitted (default: axes+context on sim, axes on ethucy, '
@@ -127,9 +131,10 @@ def _sim(args: argparse.Namespace) -> tuple[list, list[str], dict]:
     if args.save:
         write_to_card(card_path, calibration, regions)
     print(f'[calibrate] test: held-out seeds {test_seeds[0]}-{test_seeds[-1]}', file=sys.stderr)
+    test_sensors = test_sensing(args.test_sensing)
     test = simulated_errors(args.model, test_seeds, args.samples, weights=args.weights, workers=args.workers,
-                            cache=cache)
-    name = f'seeds {test_seeds[0]}-{test_seeds[-1]}'
+                            cache=cache, sensors=test_sensors)
+    name = f'seeds {test_seeds[0]}-{test_seeds[-1]}' + ('' if args.test_sensing == 'full' else ', degraded sensing')
     result = evaluate(name, test, calibration, SIM_STEPS, regions)
     args.regions = {name: regions}
     if args.compare:
@@ -138,12 +143,23 @@ def _sim(args: argparse.Namespace) -> tuple[list, list[str], dict]:
     notes = [
         f'Calibration data: validation seeds {seeds[0]}-{seeds[-1]} of the card (`data.val_seeds` '
         f'{card["data"]["val_seeds"]}), {len(calibration_errors.errors)} pedestrian forecasts; test data: held-out '
-        f'seeds {test_seeds[0]}-{test_seeds[-1]}, {len(test.errors)} forecasts. Episodes generated on the fly '
-        '(`dataset.generate_episode`), run through the backend online (CVM prior, full sensing); the forecaster '
+        f'seeds {test_seeds[0]}-{test_seeds[-1]}, {len(test.errors)} forecasts'
+        + ('' if args.test_sensing == 'full' else ' under degraded sensing (120° field of view, 30 % misses: the '
+           'regions and calibrations were fitted under full sensing)')
+        + '. Episodes generated on the fly '
+        '(`dataset.generate_episode`), run through the backend online (CVM prior); the forecaster '
         'input cut at every 2nd step as the SLAM forecaster cuts it; every track with a known true future.',
     ]
     return [result], notes, {'card': str(card_path), 'calibration': None if calibration is None else
                              calibration.to_dict(), 'regions': regions.to_dict()}
+
+
+def test_sensing(name: str):
+    """The held-out episodes' ``SensorConfig`` for ``--test-sensing`` ('full' or 'degraded')."""
+    from dynoslam_experiments.forecast_calibration import FULL_SENSING
+    from dynoslam_experiments.runs import DEGRADED_SENSING
+
+    return FULL_SENSING if name == 'full' else replace(FULL_SENSING, **DEGRADED_SENSING)
 
 
 def _ethucy(args: argparse.Namespace) -> tuple[list, list[str], dict]:
@@ -222,6 +238,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     args.method = args.method or ('none' if args.model == 'gat_flow' else DEFAULT_METHOD[args.data])
     if args.model == 'gat_flow' and args.method != 'none':
         raise SystemExit("gat_flow's covariance has no calibration method: use --method none (regions only)")
+    if args.save and args.test_sensing != 'full':
+        raise SystemExit('--save stores the fit with the command that scores it: use --test-sensing full')
     args.comparison, args.regions = [], {}
     results, notes, extra = (_sim if args.data == 'sim' else _ethucy)(args)
     headline = results[-1]
