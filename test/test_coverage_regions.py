@@ -170,6 +170,9 @@ def test_the_report_decides_the_regions_goals_from_the_calibrate_json(tmp_path: 
     (text,) = calibration_discussion([loaded, bad, none])  # the run without regions is in neither list
     assert 'every level within ±3 points for gat_stochastic' in text and 'they do not for gat_flow' in text
     assert calibration_discussion([none]) == []
+    worse = CalibrationRun('c', 'gat_stochastic', 'sim', 'none', bad.results, 'degraded')
+    assert 'scored under degraded sensing' in calibration_discussion([worse])[0]
+    assert 'scored under degraded' not in text  # the full-sensing run's miss is not blamed on the sensing
 
 
 def test_the_flow_forecasts_errors_are_cut_from_its_encoders_history() -> None:

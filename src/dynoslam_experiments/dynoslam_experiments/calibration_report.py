@@ -95,6 +95,7 @@ class CalibrationRun:
     data: str  # 'sim' or 'ethucy'
     method: str  # the covariance calibration published ('none': the raw Monte-Carlo covariance)
     results: tuple[CalibrationResult, ...]  # per held-out set; the last decides (sim: the seeds; ETH/UCY: the mean)
+    test_sensing: str = 'full'  # sim: the held-out episodes' sensing, 'full' or 'degraded' (the fit: always full)
 
     @property
     def headline(self) -> CalibrationResult:

@@ -18,8 +18,10 @@ HEADLINE_HORIZON = '2.0s'  # the horizon the README line quotes: the issue's 2 s
 DATA_LABELS = {'sim': 'simulated held-out episodes', 'ethucy': 'ETH/UCY, mean over the leave-one-scene-out folds'}
 
 
-def _where(run: CalibrationRun) -> str:
-    return f'{run.model}, {DATA_LABELS.get(run.data, run.data)} ({run.headline.name})'
+def _where(run: CalibrationRun, model: bool = True) -> str:
+    """'model, data (held-out set)', the set's name saying its sensing when it is not the fit's."""
+    where = f'{DATA_LABELS.get(run.data, run.data)} ({run.headline.name})'
+    return f'{run.model}, {where}' if model else where
 
 
 def calibration_goal_checks(runs: Sequence[CalibrationRun]) -> list[GoalCheck]:
@@ -84,7 +86,7 @@ def calibration_headline(runs: Sequence[CalibrationRun]) -> list[str]:
         regions = ' / '.join(f'{100 * last.region_coverage[k]:.1f}' for k in SIGMA_LEVELS)
         ideal = ' / '.join(f'{100 * IDEAL_COVERAGE[k]:.1f}' for k in SIGMA_LEVELS)
         lines.append(
-            f'- Coverage at {last.label}, `{run.model}`, {DATA_LABELS.get(run.data, run.data)}: 1σ / 2σ / 3σ ellipses '
+            f'- Coverage at {last.label}, `{run.model}`, {_where(run, model=False)}: 1σ / 2σ / 3σ ellipses '
             f'{ellipses} %, split-conformal regions {regions} % (ideal {ideal} %; regions within '
             f'±{100 * GOALS.coverage_tolerance:.0f} points at every level and horizon: {"yes" if met else "no"}).'
         )
@@ -93,13 +95,14 @@ def calibration_headline(runs: Sequence[CalibrationRun]) -> list[str]:
 
 def calibration_discussion(runs: Sequence[CalibrationRun]) -> list[str]:
     """One discussion line: which runs' conformal regions meet every level (and which do not), from the goals."""
-    met, missed, across_scenes = [], [], False
+    met, missed, across_scenes, other_sensing = [], [], False, False
     for run in runs:
         checks = [check for check in calibration_goal_checks([run]) if check.met is not None]
         if checks:
             ok = all(check.met for check in checks)
             (met if ok else missed).append(_where(run))
             across_scenes |= not ok and run.data == 'ethucy'
+            other_sensing |= not ok and run.test_sensing != 'full'
 
     if not (met or missed):
         return []
@@ -108,6 +111,11 @@ def calibration_discussion(runs: Sequence[CalibrationRun]) -> list[str]:
         text += f' cover every level within ±{100 * GOALS.coverage_tolerance:.0f} points for ' + '; '.join(met)
     if missed:
         text += ('; they do not' if met else ' miss some level') + ' for ' + '; '.join(missed)
-        if across_scenes:
-            text += ' (each fold\'s regions fitted on the other scenes, whose errors differ from the held-out one\'s)'
+        reasons = [reason for flag, reason in (
+            (other_sensing, 'regions fitted under full sensing, scored under degraded sensing, where the errors are '
+                            'larger in units of the covariance'),
+            (across_scenes, 'each fold\'s regions fitted on the other scenes, whose errors differ from the held-out '
+                            'one\'s')) if flag]
+        if reasons:
+            text += ' (' + '; '.join(reasons) + ')'
     return [text + '.']

@@ -254,7 +254,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.page is not None:
         args.page.parent.mkdir(parents=True, exist_ok=True)
         args.page.write_text(_page(args, results, notes, met, load))
-        run = CalibrationRun(_command(args), args.model, args.data, args.method, tuple(results))
+        run = CalibrationRun(_command(args), args.model, args.data, args.method, tuple(results), args.test_sensing)
         args.page.with_suffix('.json').write_text(json.dumps(to_json(run), indent=1) + '\n')
     summary = {
         'model': args.model, 'data': args.data, 'met': met, 'regions_met': regions_met,
