@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dynoslam_experiments.calibration_report import evaluate, region_goal_lines, region_table
+from dynoslam_experiments.calibration_report import evaluate, goal_lines, region_table
 from dynoslam_predictor.calibration import (
     CARD_FIELD,
     IDEAL,
@@ -86,7 +86,7 @@ def test_regions_cover_heavy_tailed_errors_at_every_level_where_one_ellipse_cann
     for k in LEVELS:
         assert abs(horizon.region_coverage[k] - IDEAL[k]) < 0.02
     assert np.all(np.abs(horizon.region_reliability - np.array(REGION_COVERAGES)) < 0.02)
-    assert all(line.endswith('**met**') for line in region_goal_lines(result))
+    assert all(line.endswith('**met**') for line in goal_lines(result, regions=True))
     table = region_table([result], {'student-t': regions})
     assert len(table) == 3 and f'radius {regions.level_radius(2, 1):.2f}' in table[2]
     off = CoverageRegions(REGION_COVERAGES, regions.radii * 0.6, DT, False)  # too small: the verdict says so

@@ -176,26 +176,17 @@ def verdict(met: bool) -> str:
     return 'met' if met else 'not met'
 
 
-def goal_lines(result: CalibrationResult) -> list[str]:
-    """One line per level and horizon: the calibrated coverage, the ideal, the verdict (±TOLERANCE)."""
+def goal_lines(result: CalibrationResult, regions: bool = False) -> list[str]:
+    """One line per level and horizon: the coverage of the published ellipses (with ``regions``: of the conformal
+    regions; none without them), the ideal, the verdict (±TOLERANCE)."""
     lines = []
     for horizon in result.horizons:
-        for k, ok in horizon.met().items():
+        for k, ok in (horizon.region_met() if regions else horizon.met()).items():
+            share = horizon.region_coverage[k] if regions else horizon.after.coverage[k]
+            what = f'conformal region of {_percent(IDEAL[k])} ({k}{SIGMA})' if regions else f'{k}{SIGMA} coverage'
             lines.append(
-                f'- {k}{SIGMA} coverage at {horizon.label} within ±{100 * TOLERANCE:.0f} points of '
-                f'{_percent(IDEAL[k])}: {_percent(horizon.after.coverage[k])} → **{verdict(ok)}**'
-            )
-    return lines
-
-
-def region_goal_lines(result: CalibrationResult) -> list[str]:
-    """One line per level and horizon: the conformal region's coverage, the ideal, the verdict ({} without)."""
-    lines = []
-    for horizon in result.horizons:
-        for k, ok in horizon.region_met().items():
-            lines.append(
-                f'- conformal region of {_percent(IDEAL[k])} ({k}{SIGMA}) at {horizon.label} within '
-                f'±{100 * TOLERANCE:.0f} points: {_percent(horizon.region_coverage[k])} → **{verdict(ok)}**'
+                f'- {what} at {horizon.label} within ±{100 * TOLERANCE:.0f} points of {_percent(IDEAL[k])}: '
+                f'{_percent(share)} → **{verdict(ok)}**'
             )
     return lines
 

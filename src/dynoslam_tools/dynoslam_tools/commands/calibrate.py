@@ -227,7 +227,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from dynoslam_experiments.calibration_report import (
         CalibrationRun,
         goal_lines,
-        region_goal_lines,
         reliability_figure,
         shape_table,
         table,
@@ -266,7 +265,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         summary['extra'] = extra
     else:
         print('\n'.join([*table(results), '', *shape_table(results), '', *goal_lines(headline), '',
-                         *region_goal_lines(headline)]), file=sys.stderr)
+                         *goal_lines(headline, regions=True)]), file=sys.stderr)
     return summary
 
 
@@ -283,7 +282,6 @@ def _methods(args: argparse.Namespace) -> tuple[str, ...]:
 def _page(args, results: list, notes: list[str], met: bool, load: float) -> str:
     from dynoslam_experiments.calibration_report import (
         goal_lines,
-        region_goal_lines,
         region_table,
         shape_table,
         table,
@@ -344,7 +342,7 @@ def _page(args, results: list, notes: list[str], met: bool, load: float) -> str:
         '',
         'The conformal regions of the same coverages:',
         '',
-        *region_goal_lines(headline),
+        *goal_lines(headline, regions=True),
         '',
         f'All levels at all horizons, conformal regions: **{"met" if regions_verdict(headline) else "not met"}**.',
         '',
