@@ -253,8 +253,11 @@ def reliability_figure(path, curves: Mapping[str, tuple[np.ndarray, np.ndarray]]
     ax.plot([0, 1], [0, 1], color='0.6', linewidth=1.0, label='ideal')
     for number, (label, (before, after)) in enumerate(curves.items()):
         color = f'C{number}'
-        ax.plot(NOMINAL_GRID, before, '--', color=color, linewidth=1.5, label=f'{label}, before')
-        ax.plot(NOMINAL_GRID, after, '-', color=color, linewidth=2.0, label=f'{label}, calibrated')
+        if np.array_equal(before, after):  # no covariance calibration: one curve, the published ellipses
+            ax.plot(NOMINAL_GRID, after, '-', color=color, linewidth=2.0, label=f'{label}, published ellipses')
+        else:
+            ax.plot(NOMINAL_GRID, before, '--', color=color, linewidth=1.5, label=f'{label}, before')
+            ax.plot(NOMINAL_GRID, after, '-', color=color, linewidth=2.0, label=f'{label}, calibrated')
         if regions is not None and regions.get(label) is not None:
             ax.plot(REGION_COVERAGES, regions[label], 'o', color=color, markersize=5,
                     label=f'{label}, conformal regions')
