@@ -205,3 +205,20 @@ def test_degraded_test_sensing_is_a_separate_cache_entry_and_is_not_saved(tmp_pa
     calibrate.add_arguments(parser)
     with pytest.raises(SystemExit, match='--test-sensing full'):
         calibrate.run(parser.parse_args(['--test-sensing', 'degraded', '--save']))
+
+
+def test_the_services_diagonal_is_part_of_the_fit() -> None:
+    """The service publishes covariance + min_variance I: with tiny Monte-Carlo covariances (the first steps) the
+    radii fitted with it are the Gaussian ones, without it sqrt(11) times too wide; it round-trips."""
+    rng = np.random.default_rng(8)
+    count, tiny, floor = 8000, 1e-5, 1e-4
+    covariances = np.broadcast_to(tiny * np.eye(2), (count, STEPS, 2, 2)).copy()
+    errors = ForecastErrors(rng.standard_normal((count, STEPS, 2)) * math.sqrt(tiny + floor), covariances, DT, 32)
+    with_floor = fit_regions(errors, covariances, calibrated=False, min_variance=floor)
+    without = fit_regions(errors, covariances, calibrated=False)
+    for k in LEVELS:
+        assert with_floor.level_radius(1, k) == pytest.approx(k, rel=0.06)
+        assert without.level_radius(1, k) == pytest.approx(k * math.sqrt(11.0), rel=0.06)
+    test = ForecastErrors(rng.standard_normal((count, STEPS, 2)) * math.sqrt(tiny + floor), covariances, DT, 32)
+    assert all(evaluate('floor', test, None, {'0.1s': 1}, with_floor).horizons[0].region_met().values())
+    assert CoverageRegions.from_dict(json.loads(json.dumps(with_floor.to_dict()))).min_variance == floor

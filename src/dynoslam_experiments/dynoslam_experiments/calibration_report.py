@@ -115,8 +115,8 @@ def load_calibration_run(path) -> CalibrationRun:
 def evaluate(name: str, test: ForecastErrors, calibration: CovarianceCalibration | None, steps: Mapping[str, int],
              regions: CoverageRegions | None = None) -> CalibrationResult:
     """Before/after scores of ``calibration`` (None: none, after = before) on the held-out ``test`` forecasts at
-    ``steps`` (label -> step), and the coverage of ``regions`` (fitted on the published covariance: the calibrated
-    one) on them."""
+    ``steps`` (label -> step), and the coverage of ``regions`` on them (relative to the covariance they were fitted
+    on: the calibrated one plus their ``min_variance``)."""
     after = test.covariances if calibration is None else calibrated_covariances(test, calibration)
     horizons = []
     for label, step in steps.items():
@@ -125,9 +125,10 @@ def evaluate(name: str, test: ForecastErrors, calibration: CovarianceCalibration
         e, raw, new = errors[known], covariances[known], after[known, step - 1]
         d2_raw, d2_new = squared_mahalanobis(e, raw), squared_mahalanobis(e, new)
         region_coverage = region_reliability = None
-        if regions is not None:
-            region_coverage = {k: float(np.mean(d2_new <= regions.level_radius(step, k) ** 2)) for k in LEVELS}
-            region_reliability = np.array([np.mean(d2_new <= regions.radius(step, p) ** 2) for p in regions.coverages])
+        if regions is not None:  # relative to the covariance as published: with the service's diagonal
+            d2 = squared_mahalanobis(e, new + regions.min_variance * np.eye(2))
+            region_coverage = {k: float(np.mean(d2 <= regions.level_radius(step, k) ** 2)) for k in LEVELS}
+            region_reliability = np.array([np.mean(d2 <= regions.radius(step, p) ** 2) for p in regions.coverages])
         horizons.append(HorizonResult(label, step, step_scores(e, raw), step_scores(e, new), radius_shape(d2_raw),
                                       radius_shape(d2_new), reliability(d2_raw), reliability(d2_new),
                                       region_coverage, region_reliability))

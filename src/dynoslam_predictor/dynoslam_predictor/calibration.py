@@ -277,6 +277,9 @@ class CoverageRegions:
     dt: float  # [s] the forecast step they were fitted at
     calibrated: bool  # relative to the card's calibrated covariance (True) or the raw Monte-Carlo one (False)
     provenance: Provenance | None = None
+    min_variance: float = 0.0
+    """[m^2] on the covariance's diagonal when fitted: what the forecast service adds before it publishes
+    (``ServiceConfig.min_variance``), 40 % of the first step's median variance, so it is part of the fit."""
 
     def __post_init__(self) -> None:
         coverages = np.asarray(self.coverages, dtype=float)
@@ -318,6 +321,7 @@ class CoverageRegions:
             'calibrated': self.calibrated,
             'coverages': list(self.coverages),
             'radii': self.radii.tolist(),
+            'min_variance': self.min_variance,
             'provenance': None if self.provenance is None else asdict(self.provenance),
         }
 
@@ -329,7 +333,7 @@ class CoverageRegions:
         provenance = data.get('provenance')
         return cls(tuple(float(c) for c in data['coverages']), np.asarray(data['radii'], dtype=float),
                    float(data['dt']), bool(data['calibrated']),
-                   None if provenance is None else Provenance(**provenance))
+                   None if provenance is None else Provenance(**provenance), float(data.get('min_variance', 0.0)))
 
 
 def regions_from_card(card: dict) -> CoverageRegions | None:
@@ -347,17 +351,19 @@ def regions_from_card(card: dict) -> CoverageRegions | None:
 
 
 def fit_regions(errors: ForecastErrors, covariances: np.ndarray, calibrated: bool,
-                coverages: tuple[float, ...] = REGION_COVERAGES, provenance: Provenance | None = None
-                ) -> CoverageRegions:
-    """Split-conformal radii per step of ``errors``' forecasts under the published ``covariances`` (M, T, 2, 2):
-    calibration data, never the data the regions are scored on."""
+                coverages: tuple[float, ...] = REGION_COVERAGES, provenance: Provenance | None = None,
+                min_variance: float = 0.0) -> CoverageRegions:
+    """Split-conformal radii per step of ``errors``' forecasts under ``covariances`` (M, T, 2, 2) plus
+    ``min_variance`` on the diagonal (the published covariance): calibration data, never the data the regions
+    are scored on."""
     radii = []
+    published = covariances + min_variance * np.eye(2)
     for step in range(1, errors.errors.shape[1] + 1):
-        e, cov = errors.errors[:, step - 1], covariances[:, step - 1]
+        e, cov = errors.errors[:, step - 1], published[:, step - 1]
         known = np.isfinite(e).all(axis=1) & np.isfinite(cov).all(axis=(1, 2))
         d2 = squared_mahalanobis(e[known], cov[known])
         radii.append([math.sqrt(conformal_quantile(d2, p)) for p in coverages])
-    return CoverageRegions(tuple(coverages), np.array(radii), errors.dt, calibrated, provenance)
+    return CoverageRegions(tuple(coverages), np.array(radii), errors.dt, calibrated, provenance, min_variance)
 
 
 # --- forecast errors and scores --------------------------------------------------------------------------

@@ -142,6 +142,12 @@ class MotionPredictorNode(Node):
             p['publish_after_subscribers'], p['publish_timeout'], OUTPUT_DEPTH, self.get_logger().warning,
         )
         self.create_timer(CHECK_PERIOD_S, self.outbox.check, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        regions = self.core.predictor.regions
+        if regions is not None and not math.isclose(regions.min_variance, p['min_variance']):
+            self.get_logger().warning(
+                f"min_variance {p['min_variance']} m^2 is not the {regions.min_variance} m^2 the model's coverage "
+                'regions were fitted with: their radii hold for the latter (re-run dynoslam calibrate --save)'
+            )
         self.regions_publisher = self.create_publisher(CoverageRegions, 'predictions/coverage_regions', latched())
         self.regions_publisher.publish(regions_message(self.core.predictor, self.get_clock().now().to_msg()))
         logger = self.get_logger()

@@ -22,7 +22,8 @@ from dynoslam_common.seeds import HELD_OUT_FIRST_SEED
 from dynoslam_tools.arguments import invocation, positive_int, without_option
 from dynoslam_tools.arguments import parse_seed_ranges as _seed_range
 
-HELP = "fit the stochastic predictor's covariance calibration (model card) and score it on held-out data"
+HELP = ("fit the stochastic predictor's covariance calibration and coverage regions (model card) and score them on "
+        'held-out data')
 SIM_STEPS = {'1.0s': 10, '2.0s': 20}  # dt 0.1 s
 ETHUCY_STEPS = {'1.2s': 3, '2.0s': 5, '4.8s': 12}  # dt 0.4 s: 1 s is not on the grid, 1.2 s is the next step
 METHODS = ('none', 'scale', 'axes', 'context', 'axes+context')
@@ -52,11 +53,14 @@ def fit_method(errors, method: str, provenance=None):
 
 
 def fit_published_regions(errors, calibration, provenance):
-    """Split-conformal regions of the covariance published with ``calibration`` (None: the raw one)."""
+    """Split-conformal regions of the covariance the forecast service publishes with ``calibration`` (None: the
+    raw one): with its ``min_variance`` on the diagonal."""
     from dynoslam_predictor.calibration import calibrated_covariances, fit_regions
+    from dynoslam_predictor.service import ServiceConfig
 
-    published = errors.covariances if calibration is None else calibrated_covariances(errors, calibration)
-    return fit_regions(errors, published, calibration is not None, provenance=provenance)
+    covariances = errors.covariances if calibration is None else calibrated_covariances(errors, calibration)
+    return fit_regions(errors, covariances, calibration is not None, provenance=provenance,
+                       min_variance=ServiceConfig().min_variance)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
