@@ -428,7 +428,7 @@ def coverage(d2: np.ndarray, levels=LEVELS) -> dict[int, float]:
 
 def reliability(d2: np.ndarray, nominal: np.ndarray = NOMINAL_GRID) -> np.ndarray:
     """Observed coverage of the ellipses of nominal coverage ``nominal`` (radius² -2 ln(1 - p))."""
-    radius2 = -2.0 * np.log1p(-np.asarray(nominal))
+    radius2 = gaussian_radius2(nominal)
     return np.searchsorted(np.sort(d2), radius2, side='right') / len(d2)
 
 
