@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dynoslam_predictor.adaptive_regions import coverage_of, published_d2, replay
 from dynoslam_predictor.calibration import (
     IDEAL,
     LEVELS,
@@ -67,6 +68,9 @@ class HorizonResult:
     region_coverage: dict[int, float] | None = None
     """k -> share of truths inside the conformal region of the k-sigma ideal coverage (None: no regions)."""
     region_reliability: np.ndarray | None = None  # (len(REGION_COVERAGES),) observed coverage of each region
+    adaptive_coverage: dict[int, float] | None = None
+    """k -> share of truths inside the adaptive region (``adaptive_regions.replay``: the regions tracked on the
+    test stream's matured forecasts at the card's rate), None: not run."""
 
     def met(self) -> dict[int, bool]:
         return self.after.met()
@@ -74,6 +78,11 @@ class HorizonResult:
     def region_met(self) -> dict[int, bool]:
         """Per level: the conformal region's coverage within TOLERANCE of the ideal ({} without regions)."""
         shares = self.region_coverage or {}
+        return {k: abs(share - IDEAL[k]) <= TOLERANCE for k, share in shares.items()}
+
+    def adaptive_met(self) -> dict[int, bool]:
+        """Per level: the adaptive region's coverage within TOLERANCE of the ideal ({} when not run)."""
+        shares = self.adaptive_coverage or {}
         return {k: abs(share - IDEAL[k]) <= TOLERANCE for k, share in shares.items()}
 
 
@@ -116,8 +125,13 @@ def evaluate(name: str, test: ForecastErrors, calibration: CovarianceCalibration
              regions: CoverageRegions | None = None) -> CalibrationResult:
     """Before/after scores of ``calibration`` (None: none, after = before) on the held-out ``test`` forecasts at
     ``steps`` (label -> step), and the coverage of ``regions`` on them (relative to the covariance they were fitted
-    on: the calibrated one plus their ``min_variance``)."""
+    on: the calibrated one plus their ``min_variance``); with the regions' ``adaptive_rate`` and the test
+    forecasts' issue times, also of the regions tracked causally on the test stream (``adaptive_regions.replay``)."""
     after = test.covariances if calibration is None else calibrated_covariances(test, calibration)
+    adaptive = None
+    if regions is not None and regions.adaptive_rate is not None and test.issued is not None:
+        d2_all = published_d2(test, after, regions.min_variance)
+        adaptive = (d2_all, replay(regions, d2_all, test.issued, test.dt, regions.adaptive_rate))
     horizons = []
     for label, step in steps.items():
         errors, covariances = test.errors[:, step - 1], test.covariances[:, step - 1]
@@ -129,9 +143,14 @@ def evaluate(name: str, test: ForecastErrors, calibration: CovarianceCalibration
             d2 = squared_mahalanobis(e, new + regions.min_variance * np.eye(2))
             region_coverage = {k: float(np.mean(d2 <= regions.level_radius(step, k) ** 2)) for k in LEVELS}
             region_reliability = np.array([np.mean(d2 <= regions.radius(step, p) ** 2) for p in regions.coverages])
+        adaptive_coverage = None
+        if adaptive is not None:
+            shares = coverage_of(adaptive[0][:, step - 1], adaptive[1][:, step - 1])
+            columns = {k: int(np.argmin(np.abs(np.asarray(regions.coverages) - IDEAL[k]))) for k in LEVELS}
+            adaptive_coverage = {k: float(shares[columns[k]]) for k in LEVELS}
         horizons.append(HorizonResult(label, step, step_scores(e, raw), step_scores(e, new), radius_shape(d2_raw),
                                       radius_shape(d2_new), reliability(d2_raw), reliability(d2_new),
-                                      region_coverage, region_reliability))
+                                      region_coverage, region_reliability, adaptive_coverage))
     return CalibrationResult(name, len(test.errors), tuple(horizons))
 
 
@@ -158,7 +177,8 @@ def mean_result(name: str, results: Sequence[CalibrationResult]) -> CalibrationR
                                       np.mean([h.reliability_after for h in rows], axis=0),
                                       _mean_regions([h.region_coverage for h in rows]),
                                       None if any(h.region_reliability is None for h in rows)
-                                      else np.mean([h.region_reliability for h in rows], axis=0)))
+                                      else np.mean([h.region_reliability for h in rows], axis=0),
+                                      _mean_regions([h.adaptive_coverage for h in rows])))
     return CalibrationResult(name, sum(r.forecasts for r in results), tuple(horizons))
 
 
@@ -177,14 +197,17 @@ def verdict(met: bool) -> str:
     return 'met' if met else 'not met'
 
 
-def goal_lines(result: CalibrationResult, regions: bool = False) -> list[str]:
+def goal_lines(result: CalibrationResult, regions: bool = False, adaptive: bool = False) -> list[str]:
     """One line per level and horizon: the coverage of the published ellipses (with ``regions``: of the conformal
-    regions; none without them), the ideal, the verdict (±TOLERANCE)."""
+    regions, with ``adaptive``: of the adaptive ones; none without them), the ideal, the verdict (±TOLERANCE)."""
     lines = []
     for horizon in result.horizons:
-        for k, ok in (horizon.region_met() if regions else horizon.met()).items():
-            share = horizon.region_coverage[k] if regions else horizon.after.coverage[k]
-            what = f'conformal region of {_percent(IDEAL[k])} ({k}{SIGMA})' if regions else f'{k}{SIGMA} coverage'
+        met = horizon.adaptive_met() if adaptive else horizon.region_met() if regions else horizon.met()
+        for k, ok in met.items():
+            share = (horizon.adaptive_coverage[k] if adaptive else horizon.region_coverage[k] if regions
+                     else horizon.after.coverage[k])
+            kind = 'adaptive conformal region' if adaptive else 'conformal region'
+            what = f'{kind} of {_percent(IDEAL[k])} ({k}{SIGMA})' if regions or adaptive else f'{k}{SIGMA} coverage'
             lines.append(
                 f'- {what} at {horizon.label} within ±{100 * TOLERANCE:.0f} points of {_percent(IDEAL[k])}: '
                 f'{_percent(share)} → **{verdict(ok)}**'
@@ -207,6 +230,22 @@ def region_table(results: Sequence[CalibrationResult], regions: Mapping[str, Cov
                 radius = '' if fitted is None else f'radius {fitted.level_radius(h.step, k):.2f}: '
                 cells.append(f'{radius}{_percent(h.region_coverage[k])}')
             lines.append(f'| {result.name} | {h.label} | {" | ".join(cells)} |')
+    return lines
+
+
+def adaptive_table(results: Sequence[CalibrationResult], rates: Mapping[str, float]) -> list[str]:
+    """Markdown rows: per result and horizon with adaptive regions, the rate (``rates[result.name]``, if known)
+    and the coverage of the split-conformal → adaptive region at every level."""
+    levels = ' | '.join(f'{k}{SIGMA} ({_percent(IDEAL[k])})' for k in LEVELS)
+    lines = [f'| set | rate | horizon | {levels} |', '|---' * (3 + len(LEVELS)) + '|']
+    for result in results:
+        rate = rates.get(result.name)
+        for h in result.horizons:
+            if h.adaptive_coverage is None or h.region_coverage is None:
+                continue
+            cells = [f'{_percent(h.region_coverage[k])} → {_percent(h.adaptive_coverage[k])}' for k in LEVELS]
+            lines.append(f'| {result.name} | {"-" if rate is None else f"{rate:g}"} | {h.label} | '
+                         f'{" | ".join(cells)} |')
     return lines
 
 

@@ -119,20 +119,25 @@ def scene_errors(
     predictor: Predictor, scenes: Sequence[Trajectories], samples: int, seed: int = 0, stride: int = 1
 ) -> ForecastErrors:
     """Errors of ``predictor``'s forecasts of every ``stride``-th ETH/UCY window of ``scenes`` (evaluated
-    pedestrians only); the window at step t samples with ``seed`` + t (as ``dynoslam ethucy``)."""
+    pedestrians only); the window at step t samples with ``seed`` + t (as ``dynoslam ethucy``). Each scene is a
+    stream (``streams``: its index); ``issued`` puts the scenes one after the other on one clock, each starting
+    once every forecast of the one before has matured (one deployment visiting them in turn)."""
     from dynoslam_predictor.ethucy import PREDICTED, windows
 
-    parts = []
-    for traj in scenes:
+    parts, start = [], 0.0
+    for index, traj in enumerate(scenes):
         for number, window in enumerate(windows(traj)):
             if number % stride:
                 continue
             forecast = predictor.predict(window.history, PREDICTED, samples, seed + window.step)
             rows = window.evaluated
+            count = len(window.future)
             parts.append(ForecastErrors(
                 window.future - forecast.means[rows], forecast.covariances[rows], traj.dt, samples, '',
                 window.history.positions[rows], nearest_distances(window.history.positions, None)[rows],
+                np.full(count, start + window.step * traj.dt), np.full(count, index),
             ))
+        start += (len(traj.positions) + PREDICTED + 1) * traj.dt
     return ForecastErrors.concatenate(parts)
 
 

@@ -24,9 +24,27 @@ def _where(run: CalibrationRun, model: bool = True) -> str:
     return f'{run.model}, {where}' if model else where
 
 
-def calibration_goal_checks(runs: Sequence[CalibrationRun]) -> list[GoalCheck]:
+def calibration_goal_checks(runs: Sequence[CalibrationRun], adaptive: bool = False) -> list[GoalCheck]:
     """Per run, level and horizon of its headline set: the conformal region's coverage within the tolerance of
-    the level's Gaussian ideal (not run where the run fitted no regions)."""
+    the level's Gaussian ideal (not run where the run fitted no regions); then, for the runs that tracked them
+    (``adaptive``: only those), the adaptive regions'."""
+    checks = [] if adaptive else _split_checks(runs)
+    tolerance = GOALS.coverage_tolerance
+    for run in runs:
+        for horizon in run.headline.horizons:
+            if horizon.adaptive_coverage is None:
+                continue
+            for level in SIGMA_LEVELS:
+                ideal = IDEAL_COVERAGE[level]
+                share = horizon.adaptive_coverage[level]
+                checks.append(GoalCheck(
+                    f'{_where(run)}: adaptive conformal region of {100 * ideal:.1f} % ({level}σ, tracked on the '
+                    f'held-out scene), {horizon.label}, coverage = {100 * ideal:.1f} ± {100 * tolerance:.0f} %',
+                    f'{100 * share:.1f} %', abs(share - ideal) <= tolerance))
+    return checks
+
+
+def _split_checks(runs: Sequence[CalibrationRun]) -> list[GoalCheck]:
     checks = []
     tolerance = GOALS.coverage_tolerance
     for run in runs:
@@ -46,14 +64,16 @@ def calibration_goal_checks(runs: Sequence[CalibrationRun]) -> list[GoalCheck]:
 def calibration_section(runs: Sequence[CalibrationRun]) -> list[str]:
     """Section 3c: per run and horizon, the published ellipses' and the conformal regions' coverage."""
     header = ['model', 'data (held-out set)', 'horizon',
-              *(f'{k}σ ellipse / region ({100 * IDEAL_COVERAGE[k]:.1f} %)' for k in SIGMA_LEVELS)]
+              *(f'{k}σ ellipse / region / adaptive ({100 * IDEAL_COVERAGE[k]:.1f} %)' for k in SIGMA_LEVELS)]
     rows = []
     for run in runs:
         for horizon in run.headline.horizons:
             cells = []
             for level in SIGMA_LEVELS:
                 region = '–' if horizon.region_coverage is None else f'{100 * horizon.region_coverage[level]:.1f} %'
-                cells.append(f'{100 * horizon.after.coverage[level]:.1f} % / {region}')
+                tracked = ('–' if horizon.adaptive_coverage is None
+                           else f'{100 * horizon.adaptive_coverage[level]:.1f} %')
+                cells.append(f'{100 * horizon.after.coverage[level]:.1f} % / {region} / {tracked}')
             rows.append([f'`{run.model}`', f'{DATA_LABELS.get(run.data, run.data)} ({run.headline.name})',
                          horizon.label, *cells])
     commands = '; '.join(f'`{run.command}`' for run in runs)
@@ -65,7 +85,9 @@ def calibration_section(runs: Sequence[CalibrationRun]) -> list[str]:
         'nominal coverage, the split-conformal radius of the published ellipse fitted on validation forecasts '
         '(`calibration.CoverageRegions`, the card\'s `coverage_regions`; a planner asks '
         '`predictor.regions.radius(step, p)` for its chance constraint). Coverage on held-out forecasts, the '
-        f'ellipse of the published covariance / the region of the same nominal coverage. Written by {commands}.',
+        'ellipse of the published covariance / the region of the same nominal coverage / on ETH/UCY, the region '
+        'tracked online on the held-out scene\'s matured forecasts (`adaptive_regions.AdaptiveRegions`, at the rate '
+        f'chosen on the fold\'s validation files; replayed causally). Written by {commands}.',
         '',
         _table(header, rows),
         '',
@@ -81,23 +103,33 @@ def calibration_headline(runs: Sequence[CalibrationRun]) -> list[str]:
         last = next((h for h in run.headline.horizons if h.label == HEADLINE_HORIZON), run.headline.horizons[-1])
         if last.region_coverage is None:
             continue
-        met = all(check.met for check in calibration_goal_checks([run]))
+        met = all(check.met for check in _split_checks([run]))
         ellipses = ' / '.join(f'{100 * last.after.coverage[k]:.1f}' for k in SIGMA_LEVELS)
         regions = ' / '.join(f'{100 * last.region_coverage[k]:.1f}' for k in SIGMA_LEVELS)
         ideal = ' / '.join(f'{100 * IDEAL_COVERAGE[k]:.1f}' for k in SIGMA_LEVELS)
         lines.append(
             f'- Coverage at {last.label}, `{run.model}`, {_where(run, model=False)}: 1σ / 2σ / 3σ ellipses '
             f'{ellipses} %, split-conformal regions {regions} % (ideal {ideal} %; regions within '
-            f'±{100 * GOALS.coverage_tolerance:.0f} points at every level and horizon: {"yes" if met else "no"}).'
+            f'±{100 * GOALS.coverage_tolerance:.0f} points at every level and horizon: {"yes" if met else "no"}'
+            + _adaptive_clause(run, last) + ').'
         )
     return lines
+
+
+def _adaptive_clause(run: CalibrationRun, horizon) -> str:
+    """'; adaptive regions a / b / c %, within ...: yes' for a run that tracked them, else ''."""
+    if horizon.adaptive_coverage is None:
+        return ''
+    met = all(check.met for check in calibration_goal_checks([run], adaptive=True))
+    tracked = ' / '.join(f'{100 * horizon.adaptive_coverage[k]:.1f}' for k in SIGMA_LEVELS)
+    return f'; regions tracked on the scene {tracked} %, within at every level and horizon: {"yes" if met else "no"}'
 
 
 def calibration_discussion(runs: Sequence[CalibrationRun]) -> list[str]:
     """One discussion line: which runs' conformal regions meet every level (and which do not), from the goals."""
     met, missed, across_scenes, other_sensing = [], [], False, False
     for run in runs:
-        checks = [check for check in calibration_goal_checks([run]) if check.met is not None]
+        checks = [check for check in _split_checks([run]) if check.met is not None]
         if checks:
             ok = all(check.met for check in checks)
             (met if ok else missed).append(_where(run))
@@ -118,4 +150,9 @@ def calibration_discussion(runs: Sequence[CalibrationRun]) -> list[str]:
                             'one\'s')) if flag]
         if reasons:
             text += ' (' + '; '.join(reasons) + ')'
+    tracked = [(run, all(check.met for check in checks)) for run in runs
+               if (checks := calibration_goal_checks([run], adaptive=True))]
+    for run, ok in tracked:
+        text += (f'; tracked online on the held-out scene\'s matured forecasts (adaptive regions) they '
+                 f'{"cover every level within the tolerance" if ok else "still miss some level"} for {_where(run)}')
     return [text + '.']

@@ -22,7 +22,7 @@ heavy-tailed: a context that predicts the mixing scale removes the heavy tail), 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -280,6 +280,9 @@ class CoverageRegions:
     min_variance: float = 0.0
     """[m^2] on the covariance's diagonal when fitted: what the forecast service adds before it publishes
     (``ServiceConfig.min_variance``), 40 % of the first step's median variance, so it is part of the fit."""
+    adaptive_rate: float | None = None
+    """[1] the rate at which a deployment tracks these radii on its matured forecasts
+    (``adaptive_regions.AdaptiveRegions``), chosen on validation streams; None: not chosen."""
 
     def __post_init__(self) -> None:
         coverages = np.asarray(self.coverages, dtype=float)
@@ -322,6 +325,7 @@ class CoverageRegions:
             'coverages': list(self.coverages),
             'radii': self.radii.tolist(),
             'min_variance': self.min_variance,
+            'adaptive_rate': self.adaptive_rate,
             'provenance': None if self.provenance is None else asdict(self.provenance),
         }
 
@@ -333,7 +337,8 @@ class CoverageRegions:
         provenance = data.get('provenance')
         return cls(tuple(float(c) for c in data['coverages']), np.asarray(data['radii'], dtype=float),
                    float(data['dt']), bool(data['calibrated']),
-                   None if provenance is None else Provenance(**provenance), float(data.get('min_variance', 0.0)))
+                   None if provenance is None else Provenance(**provenance), float(data.get('min_variance', 0.0)),
+                   None if data.get('adaptive_rate') is None else float(data['adaptive_rate']))
 
 
 def regions_from_card(card: dict) -> CoverageRegions | None:
@@ -380,32 +385,51 @@ class ForecastErrors:
     source: str = ''  # what they are: data, seeds or files
     past: np.ndarray | None = None  # (M, H + 1, 2) [m] the forecast's input track, NaN where unknown
     nearest: np.ndarray | None = None  # (M,) [m] distance to the nearest other track or the robot (inf: none)
+    issued: np.ndarray | None = None
+    """(M,) [s] when each forecast was issued on its stream's clock (``adaptive_regions.replay``), None: unknown."""
+    streams: np.ndarray | None = None  # (M,) int: which stream (ETH/UCY file) each forecast belongs to
 
     def __post_init__(self) -> None:
         if self.errors.shape[:2] != self.covariances.shape[:2] or self.errors.shape[2:] != (2,):
             raise ValueError(f'errors {self.errors.shape} and covariances {self.covariances.shape} differ')
+        for name in ('issued', 'streams'):
+            value = getattr(self, name)
+            if value is not None and value.shape != (len(self.errors),):
+                raise ValueError(f'{name} {value.shape} must be ({len(self.errors)},)')
 
     @classmethod
     def concatenate(cls, parts: list[ForecastErrors]) -> ForecastErrors:
         first = parts[0]
         past = None if any(p.past is None for p in parts) else np.concatenate([p.past for p in parts])
         nearest = None if any(p.nearest is None for p in parts) else np.concatenate([p.nearest for p in parts])
+        issued = None if any(p.issued is None for p in parts) else np.concatenate([p.issued for p in parts])
+        streams = None if any(p.streams is None for p in parts) else np.concatenate([p.streams for p in parts])
         return cls(
             np.concatenate([p.errors for p in parts]), np.concatenate([p.covariances for p in parts]), first.dt,
-            first.num_samples, first.source, past, nearest,
+            first.num_samples, first.source, past, nearest, issued, streams,
         )
 
+    def select(self, rows: np.ndarray) -> ForecastErrors:
+        """The forecasts ``rows`` (a boolean mask or indices) of these."""
+
+        def pick(value):
+            return None if value is None else value[rows]
+
+        return replace(self, errors=self.errors[rows], covariances=self.covariances[rows], past=pick(self.past),
+                       nearest=pick(self.nearest), issued=pick(self.issued), streams=pick(self.streams))
+
     def save(self, path) -> None:
-        extra = {} if self.past is None else {'past': self.past, 'nearest': self.nearest}
+        extra = {name: getattr(self, name) for name in ('past', 'nearest', 'issued', 'streams')
+                 if getattr(self, name) is not None}
         np.savez_compressed(path, errors=self.errors, covariances=self.covariances, dt=self.dt,
                             num_samples=self.num_samples, source=self.source, **extra)
 
     @classmethod
     def load(cls, path) -> ForecastErrors:
         with np.load(path, allow_pickle=False) as data:
-            past, nearest = data.get('past'), data.get('nearest')
+            optional = {name: data.get(name) for name in ('past', 'nearest', 'issued', 'streams')}
             return cls(data['errors'], data['covariances'], float(data['dt']), int(data['num_samples']),
-                       str(data['source']), past, nearest)
+                       str(data['source']), **optional)
 
     def step(self, step: int) -> tuple[np.ndarray, np.ndarray]:
         """Errors (n, 2) and covariances (n, 2, 2) at forecast step ``step`` (1-based) where the truth is known."""

@@ -63,6 +63,17 @@ def fit_published_regions(errors, calibration, provenance):
                        min_variance=ServiceConfig().min_variance)
 
 
+def choose_published_rate(errors, calibration, regions):
+    """The adaptation rate of ``regions`` chosen on the calibration ``errors``' streams (the validation files:
+    each replayed with regions fitted on the others, ``adaptive_regions.choose_rate``), under the covariance
+    they were fitted on."""
+    from dynoslam_predictor.adaptive_regions import choose_rate
+    from dynoslam_predictor.calibration import calibrated_covariances
+
+    covariances = errors.covariances if calibration is None else calibrated_covariances(errors, calibration)
+    return choose_rate(errors, covariances, regions.calibrated, regions.min_variance)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``dynoslam calibrate``."""
     parser.add_argument('--model', choices=MODELS, default='gat_stochastic')
@@ -84,7 +95,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--ethucy-data', type=Path, default=None, help='ETH/UCY directory (default $DYNOSLAM_ETHUCY)')
     parser.add_argument('--folds', nargs='+', default=None, help='ETH/UCY folds (default: all five)')
     parser.add_argument('--stride', type=positive_int, default=2, help='ETH/UCY: every n-th calibration window')
-    parser.add_argument('--test-stride', type=positive_int, default=3, help='ETH/UCY: every n-th test window')
+    parser.add_argument('--test-stride', type=positive_int, default=1,
+                        help='ETH/UCY: every n-th test window (default every one: the adaptive regions are replayed '
+                             'on the scene as a deployment forecasts it, at every step)')
     parser.add_argument('--workers', type=positive_int, default=1, help='sim: episode processes')
     parser.add_argument('--cache', type=Path, default=None, help='keep/reuse forecast errors here (outside the repo)')
     parser.add_argument('--save', action='store_true',
@@ -187,7 +200,9 @@ def _ethucy(args: argparse.Namespace) -> tuple[list, list[str], dict]:
         def errors(part: str, files: tuple[str, ...], stride: int, predictor=predictor, fold=fold) -> ForecastErrors:
             path = None if args.cache is None else args.cache / 'ethucy' / f'{fold}_{part}_{args.samples}_{stride}.npz'
             if path is not None and path.is_file():
-                return ForecastErrors.load(path)
+                cached = ForecastErrors.load(path)
+                if cached.issued is not None:  # kept before the forecasts had their issue times: computed again
+                    return cached
             found = scene_errors(predictor, load_files(files, data_dir), args.samples, stride=stride)
             if path is not None:
                 path.parent.mkdir(parents=True, exist_ok=True)
@@ -201,6 +216,9 @@ def _ethucy(args: argparse.Namespace) -> tuple[list, list[str], dict]:
                                 git.dirty)
         calibration = fit_method(calibration_errors, args.method, provenance)
         regions = fit_published_regions(calibration_errors, calibration, provenance)
+        choice = choose_published_rate(calibration_errors, calibration, regions)
+        regions = replace(regions, adaptive_rate=choice.rate)
+        args.rates[fold] = choice
         card_path = weights_dir(fold) / f'{ModelName.parse(args.model).network}.json'
         if args.save:
             write_to_card(card_path, calibration, regions)
@@ -243,11 +261,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise SystemExit("gat_flow's covariance has no calibration method: use --method none (regions only)")
     if args.save and args.test_sensing != 'full':
         raise SystemExit('--save stores the fit with the command that scores it: use --test-sensing full')
-    args.comparison, args.regions = [], {}
+    args.comparison, args.regions, args.rates = [], {}, {}
     results, notes, extra = (_sim if args.data == 'sim' else _ethucy)(args)
     headline = results[-1]
     met = all(all(h.met().values()) for h in headline.horizons)
     regions_met = regions_verdict(headline)
+    adaptive_met = adaptive_verdict(headline)
     if args.figure is not None:
         args.figure.parent.mkdir(parents=True, exist_ok=True)
         curves = {h.label: (h.reliability_before, h.reliability_after) for h in headline.horizons}
@@ -261,21 +280,30 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         args.page.with_suffix('.json').write_text(json.dumps(to_json(run), indent=1) + '\n')
     summary = {
         'model': args.model, 'data': args.data, 'met': met, 'regions_met': regions_met,
-        'horizons': to_json({h.label: {'before': h.before, 'after': h.after, 'regions': h.region_coverage}
-                             for h in headline.horizons}),
+        'adaptive_met': adaptive_met,
+        'horizons': to_json({h.label: {'before': h.before, 'after': h.after, 'regions': h.region_coverage,
+                                       'adaptive': h.adaptive_coverage} for h in headline.horizons}),
         **({} if args.json else {'table': '\n'.join(table(results))}),
     }
     if args.json:
         summary['extra'] = extra
     else:
         print('\n'.join([*table(results), '', *shape_table(results), '', *goal_lines(headline), '',
-                         *goal_lines(headline, regions=True)]), file=sys.stderr)
+                         *goal_lines(headline, regions=True), '', *goal_lines(headline, adaptive=True)]),
+              file=sys.stderr)
     return summary
 
 
 def regions_verdict(result) -> bool:
     """Whether ``result``'s conformal regions meet every level at every horizon (False without regions)."""
     return all(h.region_coverage is not None and all(h.region_met().values()) for h in result.horizons)
+
+
+def adaptive_verdict(result) -> bool | None:
+    """Whether ``result``'s adaptive regions meet every level at every horizon (None: not run)."""
+    if any(h.adaptive_coverage is None for h in result.horizons):
+        return None
+    return all(all(h.adaptive_met().values()) for h in result.horizons)
 
 
 def _methods(args: argparse.Namespace) -> tuple[str, ...]:
@@ -350,8 +378,58 @@ def _page(args, results: list, notes: list[str], met: bool, load: float) -> str:
         '',
         f'All levels at all horizons, conformal regions: **{"met" if regions_verdict(headline) else "not met"}**.',
         '',
+        *_adaptive(args, results),
     ]
     return '\n'.join(lines)
+
+
+def _adaptive(args, results: list) -> list[str]:
+    """The adaptive regions' section (ETH/UCY: the validation files are streams to choose the rate on)."""
+    if not args.rates:
+        return []
+    from dynoslam_experiments.calibration_report import adaptive_table, goal_lines
+    from dynoslam_predictor.adaptive_regions import MAX_LOG_CHANGE
+
+    headline = results[-1]
+    rates = sorted(next(iter(args.rates.values())).losses)
+
+    def cell(choice, rate: float) -> str:
+        text = f'{choice.losses[rate]:.4f} ({100 * choice.coverage_errors[rate]:.1f})'
+        return f'**{text}**' if rate == choice.rate else text
+
+    losses = [f'| {fold} | {choice.streams} | ' + ' | '.join(cell(choice, r) for r in rates) + ' |'
+              for fold, choice in args.rates.items()]
+    verdict = adaptive_verdict(headline)
+    return [
+        '## Adaptive regions (tracked on the held-out scene\'s matured forecasts)',
+        '',
+        'A deployment observes each forecast\'s truth h steps after it was made, so it can track the radii on its '
+        'own scene (`adaptive_regions.AdaptiveRegions`, adaptive conformal inference: per step and coverage p, at '
+        'every tick whose forecasts\' step h has matured, log rho += rate (share of them outside the radius they '
+        f'were published with - (1 - p)), from the card\'s split-conformal radii, at most e^{MAX_LOG_CHANGE:g} '
+        'from them). The held-out scene is replayed causally (`adaptive_regions.replay`): a forecast is scored with '
+        'the radii published when it was made, which only forecasts matured by then have moved; a fold\'s files '
+        'one after the other.',
+        '',
+        'The rate is chosen per fold on its validation files only (`adaptive_regions.choose_rate`): each file '
+        'replayed with the regions fitted on the other files; the rate with the least pinball loss of the '
+        'published log radius (the proper score of a quantile: it charges misses and radii that swing) decides, '
+        'in bold; in brackets the mean over files and steps of the worst level\'s |coverage - ideal| [points]. '
+        'It is stored in the card\'s `coverage_regions.adaptive_rate` with `--save`.',
+        '',
+        '| fold | validation files | ' + ' | '.join(f'rate {r:g}' for r in rates) + ' |',
+        '|---' * (2 + len(rates)) + '|',
+        *losses,
+        '',
+        'Coverage on the held-out scenes, the split-conformal region → the adaptive one:',
+        '',
+        *adaptive_table(results, {fold: choice.rate for fold, choice in args.rates.items()}),
+        '',
+        *goal_lines(headline, adaptive=True),
+        '',
+        f'All levels at all horizons, adaptive regions: **{"met" if verdict else "not met"}**.',
+        '',
+    ]
 
 
 def _comparison(args) -> list[str]:

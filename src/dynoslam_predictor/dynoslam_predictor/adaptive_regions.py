@@ -1,0 +1,200 @@
+"""Adaptive coverage regions: the card's split-conformal radii, tracked online on the deployment's own matured
+forecasts (ROS-free, numpy).
+
+Why: split-conformal radii (``calibration.CoverageRegions``) cover p of the forecasts that are exchangeable with
+their calibration forecasts, and a new scene is not: on ETH/UCY, regions fitted on the other scenes cover 53.8 %
+of the ETH scene's truths at the 2-sigma level (86.5 %) and 91.7 % of ZARA2's (docs/results/calibration_ethucy.md).
+A robot sees its scene's truths a few seconds late (a forecast's step h matures when the pedestrian's position
+h steps later is observed), so it can keep its radii where its own scene puts them. Adaptive conformal
+inference (Gibbs & Candès 2021), applied per forecast step h and nominal coverage p to the log radius, does that
+with a guarantee that needs no exchangeability: at every tick whose forecasts' step h has matured,
+
+    log rho <- log rho + rate * (misses / n - (1 - p)),
+
+misses the n forecasts of that tick whose truth fell outside the radius they were *published* with. The share of
+ticks' misses then stays within (B + rate) / (rate * N) of 1 - p over N ticks for any sequence of errors (B the
+range of log rho it moves over, here 2 MAX_LOG_CHANGE), which is the coverage a user of the published regions
+gets. It starts from the card's split-conformal radii, so before anything has matured it publishes what they do.
+
+One update per tick (the tick's mean), not one per forecast: a crowd's forecasts miss together, and with one
+update per forecast a 50-pedestrian UNIV window moved the radius by 50 rates at once, into the MAX_LOG_CHANGE bound
+(scratch comparison, Dec 25: on the held-out UNIV scene 45.8 / 80.4 / 98.6 % at 2 s, where one update per tick
+gave 39.2 / 86.5 / 98.9 %); the rate is then per tick, whatever the crowd's size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from dynoslam_predictor.calibration import (
+    IDEAL,
+    LEVELS,
+    CoverageRegions,
+    ForecastErrors,
+    fit_regions,
+    squared_mahalanobis,
+)
+
+DEFAULT_RATE = 1.0
+"""[1] change of log rho per matured tick and unit of (share of misses - (1 - p)): the fallback of a card whose
+regions carry no rate chosen on validation streams (``dynoslam calibrate --data ethucy`` chooses one per fold)."""
+RATES = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
+"""The rates ``choose_rate`` compares on validation streams."""
+MAX_LOG_CHANGE = 3.0
+"""|log rho - log rho_prior| at most: no stream of misses, however long, takes a radius 20 times from the card's."""
+
+
+@dataclass
+class AdaptiveRegions:
+    """Per forecast step and nominal coverage, a radius tracked on matured forecasts (``update``); ``current``
+    gives them as ``CoverageRegions`` (the card's coverages, radii made non-decreasing in the coverage)."""
+
+    prior: CoverageRegions
+    rate: float = DEFAULT_RATE  # [1] per matured tick
+    log_radii: np.ndarray = field(init=False)  # (T, C) [log 1]
+    matured: np.ndarray = field(init=False)  # (T,) matured forecasts seen per step
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.rate) and self.rate > 0.0):
+            raise ValueError(f'the adaptation rate must be positive, got {self.rate}')
+        self.log_radii = np.log(self.prior.radii).copy()
+        self.matured = np.zeros(self.prior.steps, dtype=int)
+
+    @property
+    def steps(self) -> int:
+        return self.prior.steps
+
+    def update(self, step: int, d2: np.ndarray, published: np.ndarray) -> int:
+        """Fold in one tick's matured forecasts at step ``step`` (1-based): their squared Mahalanobis distances
+        ``d2`` (n,) and the radii they were published with, ``published`` (C,) or (n, C). One update of every
+        coverage's radius by the tick's share of misses; non-finite or negative distances are skipped. Returns
+        how many forecasts were used."""
+        if not 1 <= step <= self.steps:
+            raise ValueError(f'step {step} outside 1..{self.steps}')
+        d2 = np.asarray(d2, dtype=float).ravel()
+        published = np.broadcast_to(np.asarray(published, dtype=float), (len(d2), len(self.prior.coverages)))
+        known = np.isfinite(d2) & (d2 >= 0.0) & np.isfinite(published).all(axis=1)
+        if not known.any():
+            return 0
+        misses = np.mean(d2[known, None] > published[known] ** 2, axis=0)
+        alpha = 1.0 - np.asarray(self.prior.coverages)
+        prior = np.log(self.prior.radii[step - 1])
+        self.log_radii[step - 1] = np.clip(self.log_radii[step - 1] + self.rate * (misses - alpha),
+                                           prior - MAX_LOG_CHANGE, prior + MAX_LOG_CHANGE)
+        self.matured[step - 1] += int(known.sum())
+        return int(known.sum())
+
+    def radii(self, step: int) -> np.ndarray:
+        """(C,) the radii at ``step`` as published now (non-decreasing in the coverage)."""
+        return np.maximum.accumulate(np.exp(self.log_radii[step - 1]))
+
+    def current(self) -> CoverageRegions:
+        """The tracked radii as regions (non-decreasing in the coverage: a level's radius is at least the one
+        below it, as a region of higher coverage must contain the lower one)."""
+        return replace(self.prior, radii=np.maximum.accumulate(np.exp(self.log_radii), axis=1))
+
+
+def replay(prior: CoverageRegions, d2: np.ndarray, issued: np.ndarray, dt: float, rate: float) -> np.ndarray:
+    """The radii an ``AdaptiveRegions`` fed causally would have published with each forecast of one stream.
+
+    ``d2`` (M, T): squared Mahalanobis distance of forecast m's truth at step h (NaN: never observed);
+    ``issued`` (M,) [s]: when it was issued, on the stream's clock (the forecasts of one tick share it). Step h
+    of the forecasts issued at t matures at t + h dt, one update with the radii they were published with, which
+    the forecasts issued at or after that time see (at equal times maturing comes first: the truth is observed,
+    then the next forecast is made). Returns (M, T, C) radii [1].
+    """
+    d2 = np.asarray(d2, dtype=float)
+    issued = np.asarray(issued, dtype=float)
+    if d2.ndim != 2 or issued.shape != (len(d2),):
+        raise ValueError(f'd2 {d2.shape} and issued {issued.shape} do not match')
+    steps = min(d2.shape[1], prior.steps)
+    out = np.empty((len(d2), steps, len(prior.coverages)))
+    tolerance = 1e-6 * dt
+    order = np.argsort(issued, kind='stable')
+    ordered = issued[order]
+    times, starts = np.unique(ordered, return_index=True)
+    ends = [*starts[1:], len(ordered)]
+    for step in range(1, steps + 1):
+        tracker = AdaptiveRegions(prior, rate)
+        matures = ordered + step * dt  # sorted as ``ordered``
+        scores = d2[order, step - 1]
+        done = 0
+        for time, start, end in zip(times, starts, ends, strict=True):
+            ready = int(np.searchsorted(matures, time + tolerance, side='right'))
+            while done < ready:  # one update per issue tick that has matured
+                tick = done + int(np.searchsorted(ordered[done:ready], ordered[done], side='right'))
+                tracker.update(step, scores[done:tick], out[order[done:tick], step - 1])
+                done = tick
+            out[order[start:end], step - 1] = tracker.radii(step)
+    return out
+
+
+def coverage_of(d2: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """Share of the finite ``d2`` (M,) inside the per-forecast radii (M, C): (C,) coverage per region."""
+    known = np.isfinite(d2)
+    return np.mean(d2[known, None] <= radii[known] ** 2, axis=0)
+
+
+@dataclass(frozen=True)
+class RateChoice:
+    """The rate ``choose_rate`` picked and what every compared rate scored on the validation streams."""
+
+    rate: float
+    losses: dict[float, float]
+    """rate -> pinball loss of the published log radius [nats], mean over streams, steps and coverages: what
+    decides."""
+    coverage_errors: dict[float, float]
+    """rate -> mean over streams and steps of the worst sigma level's |coverage - ideal| [1]: what it gives."""
+    streams: int  # validation streams each rate was replayed on
+
+
+def published_d2(errors: ForecastErrors, covariances: np.ndarray, min_variance: float) -> np.ndarray:
+    """(M, T) squared Mahalanobis distance of every truth under the published covariance (``covariances`` plus
+    ``min_variance`` on the diagonal); NaN where the truth is unknown."""
+    published = covariances + min_variance * np.eye(2)
+    known = np.isfinite(errors.errors).all(axis=2) & np.isfinite(published).all(axis=(2, 3))
+    d2 = np.full(errors.errors.shape[:2], np.nan)
+    d2[known] = squared_mahalanobis(errors.errors[known], published[known])
+    return d2
+
+
+def pinball_loss(d2: np.ndarray, radii: np.ndarray, coverages: tuple[float, ...]) -> float:
+    """Mean pinball (quantile) loss [nats] of the log radii (M, C) as the coverages' quantiles of the log radius
+    sqrt(d2) (M,) of the truth: the proper score of a quantile, so it charges both a radius that misses too
+    often and one that swings wider than it needs (coverage alone is met on average by a radius that jumps)."""
+    known = np.isfinite(d2)
+    residual = 0.5 * np.log(np.maximum(d2[known], 1e-12))[:, None] - np.log(radii[known])
+    p = np.asarray(coverages)[None, :]
+    return float(np.mean(np.maximum(p * residual, (p - 1.0) * residual)))
+
+
+def choose_rate(errors: ForecastErrors, covariances: np.ndarray, calibrated: bool, min_variance: float,
+                rates: tuple[float, ...] = RATES) -> RateChoice:
+    """The rate of ``rates`` whose tracked radii score best on validation streams the regions were not fitted on:
+    for each stream (``errors.streams``, e.g. one ETH/UCY validation file) the regions are fitted on the others
+    and replayed on it; a rate's loss is the pinball loss of its radii (``pinball_loss``), mean over streams and
+    forecast steps. ValueError without streams or issue times, or with fewer than two streams.
+    """
+    if errors.streams is None or errors.issued is None:
+        raise ValueError('choosing a rate needs the forecasts\' streams and issue times')
+    names = np.unique(errors.streams)
+    if len(names) < 2:
+        raise ValueError('choosing a rate needs two streams or more (one is replayed, the others fit)')
+    d2 = published_d2(errors, covariances, min_variance)
+    levels = np.array([IDEAL[k] for k in LEVELS])
+    losses, coverage_errors = dict.fromkeys(rates, 0.0), dict.fromkeys(rates, 0.0)
+    for name in names:
+        rows = errors.streams == name
+        prior = fit_regions(errors.select(~rows), covariances[~rows], calibrated, min_variance=min_variance)
+        columns = [int(np.argmin(np.abs(np.asarray(prior.coverages) - level))) for level in levels]
+        for rate in rates:
+            radii = replay(prior, d2[rows], errors.issued[rows], errors.dt, rate)
+            steps = range(radii.shape[1])
+            worst = [np.max(np.abs(coverage_of(d2[rows, step], radii[:, step])[columns] - levels)) for step in steps]
+            pinball = [pinball_loss(d2[rows, step], radii[:, step], prior.coverages) for step in steps]
+            coverage_errors[rate] += float(np.mean(worst)) / len(names)
+            losses[rate] += float(np.mean(pinball)) / len(names)
+    best = min(rates, key=lambda rate: losses[rate])
+    return RateChoice(best, losses, coverage_errors, len(names))
