@@ -234,3 +234,48 @@ def test_scene_forecasts_are_streams_on_one_clock_each_scene_after_the_last_matu
     assert np.all(np.diff(first) == pytest.approx(0.4)) and first[0] == pytest.approx(7 * 0.4)
     assert second[0] > first[-1] + PREDICTED * 0.4  # the first scene's forecasts have all matured
     assert np.allclose(errors.errors, 0.0, atol=1e-9)  # constant velocity is exact for this walker
+
+
+def test_online_regions_mature_forecasts_from_later_observations_as_the_replay_does() -> None:
+    from dynoslam_predictor.adaptive_regions import OnlineRegions
+
+    rng = np.random.default_rng(12)
+    dt_ns = round(DT * 1e9)
+    online = OnlineRegions(gaussian_regions(), rate=0.2)
+    ticks, ids = 40, [3, 7, 9]
+    walk = rng.standard_normal((ticks + STEPS, len(ids), 2)) * 2.0  # positions: errors 2x the prior's scale
+    means, covariances = np.zeros((len(ids), STEPS, 2)), np.broadcast_to(np.eye(2), (len(ids), STEPS, 2, 2))
+    d2, issued = np.full((ticks * len(ids), STEPS), np.nan), np.repeat(np.arange(ticks) * DT, len(ids))
+    for tick in range(ticks + STEPS):
+        used, reasons = online.observed(tick * dt_ns + 1000, dict(zip(ids, walk[tick], strict=True)))  # 1 us jitter
+        assert reasons == [] and used == len(ids) * min(tick, STEPS, max(0, ticks + STEPS - tick))
+        if tick < ticks:
+            online.forecasted(tick * dt_ns, ids, means, covariances)
+            for h in range(1, STEPS + 1):
+                d2[tick * len(ids):(tick + 1) * len(ids), h - 1] = np.sum(walk[tick + h] ** 2, axis=1)
+    expected = replay(gaussian_regions(), d2, issued, DT, 0.2)
+    assert online.ticks == ticks * STEPS and online.pending == []
+    assert np.all(online.regions.radii > gaussian_regions().radii)  # grown towards the scene's errors
+    replayed = AdaptiveRegions(gaussian_regions(), 0.2)
+    for h in range(1, STEPS + 1):  # the same updates in the same order as the replay's
+        for tick in range(ticks):
+            rows = slice(tick * len(ids), (tick + 1) * len(ids))
+            replayed.update(h, d2[rows, h - 1], expected[rows.start, h - 1])
+    assert np.allclose(online.regions.radii, replayed.current().radii)
+
+
+def test_online_regions_survive_repeats_jumps_back_and_bad_positions() -> None:
+    from dynoslam_predictor.adaptive_regions import OnlineRegions
+
+    dt_ns = round(DT * 1e9)
+    online = OnlineRegions(gaussian_regions(), rate=0.2)
+    online.forecasted(0, [1, 2], np.zeros((2, STEPS, 2)), np.broadcast_to(np.eye(2), (2, STEPS, 2, 2)))
+    used, _ = online.observed(dt_ns, {1: np.array([5.0, 0.0]), 2: np.array([np.nan, 0.0]), 8: np.zeros(2)})
+    assert used == 1  # NaN and the unknown id 8 skipped
+    before = online.regions.radii.copy()
+    used, reasons = online.observed(dt_ns, {1: np.array([5.0, 0.0])})
+    assert used == 0 and 'repeated stamp' in reasons[0] and np.array_equal(online.regions.radii, before)
+    used, reasons = online.observed(0, {1: np.zeros(2)})  # a bag looped
+    assert used == 0 and 'time jumped back' in reasons[0] and online.pending == []
+    online.forecasted(0, [1], np.zeros((1, STEPS, 2)), np.zeros((1, STEPS, 2, 2)))  # singular: no score
+    assert online.observed(dt_ns, {1: np.ones(2)})[0] == 0 and np.array_equal(online.regions.radii, before)

@@ -198,3 +198,88 @@ def choose_rate(errors: ForecastErrors, covariances: np.ndarray, calibrated: boo
             losses[rate] += float(np.mean(pinball)) / len(names)
     best = min(rates, key=lambda rate: losses[rate])
     return RateChoice(best, losses, coverage_errors, len(names))
+
+
+@dataclass
+class _Pending:
+    """One tick's published forecasts, waiting for their steps to mature."""
+
+    time_ns: int
+    ids: dict[int, int]  # pedestrian id -> row
+    means: np.ndarray  # (N, T, 2) [m]
+    inverses: np.ndarray  # (N, T, 2, 2) [1/m^2] of the published covariances
+    radii: np.ndarray  # (T, C) [1] as published with them
+    matured: set[int] = field(default_factory=set)  # steps already folded in
+
+
+class OnlineRegions:
+    """``AdaptiveRegions`` fed from a live stream: the forecasts as published (``forecasted``) and the positions
+    observed later (``observed``): a forecast's step h matures at the first observation within ``tolerance`` of
+    its issue time + h dt, one update per (tick, step) with the pedestrians of that tick observed then.
+
+    Bad input does not move the radii: non-finite positions and unknown ids are skipped, a repeated or older
+    stamp matures nothing again, and a time jump back (a bag's loop) drops every pending forecast
+    (returned as a reason by ``observed``).
+    """
+
+    def __init__(self, prior: CoverageRegions, rate: float | None = None, tolerance: float = 0.25) -> None:
+        self.tracker = AdaptiveRegions(prior, DEFAULT_RATE if rate is None else rate)
+        self.dt_ns = round(prior.dt * 1e9)
+        self.tolerance_ns = round(tolerance * prior.dt * 1e9)
+        self.pending: list[_Pending] = []
+        self.last_ns: int | None = None
+        self.ticks = 0  # (tick, step) updates so far
+
+    @property
+    def regions(self) -> CoverageRegions:
+        return self.tracker.current()
+
+    def forecasted(self, time_ns: int, ids: list[int], means: np.ndarray, covariances: np.ndarray) -> None:
+        """Keep the forecasts published at ``time_ns``: ``means`` (N, T, 2) [m], ``covariances`` (N, T, 2, 2) [m^2]
+        as published (the service's diagonal included) of the pedestrians ``ids``."""
+        steps = min(means.shape[1], self.tracker.steps) if len(ids) else 0
+        if not steps:
+            return
+        covariances = covariances[:, :steps]
+        det = covariances[..., 0, 0] * covariances[..., 1, 1] - covariances[..., 0, 1] * covariances[..., 1, 0]
+        inverse = np.empty_like(covariances)
+        inverse[..., 0, 0], inverse[..., 1, 1] = covariances[..., 1, 1], covariances[..., 0, 0]
+        inverse[..., 0, 1], inverse[..., 1, 0] = -covariances[..., 0, 1], -covariances[..., 1, 0]
+        with np.errstate(divide='ignore', invalid='ignore'):
+            inverse /= det[..., None, None]
+        radii = np.array([self.tracker.radii(step) for step in range(1, steps + 1)])
+        self.pending.append(_Pending(time_ns, {int(p): row for row, p in enumerate(ids)}, means[:, :steps].copy(),
+                                     inverse, radii))
+
+    def observed(self, time_ns: int, positions: dict[int, np.ndarray]) -> tuple[int, list[str]]:
+        """Positions [m] of the pedestrians observed at ``time_ns``: fold in every forecast step that matures now.
+        Returns (forecasts folded in, reasons for what was dropped)."""
+        reasons = []
+        if self.last_ns is not None and time_ns < self.last_ns:
+            reasons.append(f'time jumped back to {time_ns * 1e-9:.3f} s: {len(self.pending)} pending forecast '
+                           'ticks dropped')
+            self.pending.clear()
+        if self.last_ns is not None and time_ns == self.last_ns:
+            return 0, [f'repeated stamp {time_ns * 1e-9:.3f} s: nothing matured again']
+        self.last_ns = time_ns
+        used = 0
+        for tick in self.pending:
+            step, rest = divmod(time_ns - tick.time_ns + self.tolerance_ns, self.dt_ns)
+            if step < 1 or step > len(tick.radii) or rest > 2 * self.tolerance_ns or step in tick.matured:
+                continue
+            tick.matured.add(step)
+            d2 = []
+            for pedestrian, position in positions.items():
+                row = tick.ids.get(int(pedestrian))
+                position = np.asarray(position, dtype=float)
+                if row is None or position.shape != (2,) or not np.isfinite(position).all():
+                    continue
+                error = position - tick.means[row, step - 1]
+                d2.append(float(error @ tick.inverses[row, step - 1] @ error))
+            if d2:
+                used += self.tracker.update(step, np.array(d2), tick.radii[step - 1])
+                self.ticks += 1
+        self.pending = [t for t in self.pending  # a tick whose steps all matured or are past has nothing left
+                        if len(t.matured) < len(t.radii)
+                        and time_ns - t.time_ns < len(t.radii) * self.dt_ns + self.tolerance_ns]
+        return used, reasons
