@@ -218,3 +218,43 @@ def test_the_node_latches_the_models_coverage_regions_for_late_subscribers(ros_c
         finally:
             node.destroy_node()
             probe.destroy_node()
+
+
+def test_with_adapt_regions_the_node_tracks_the_radii_on_matured_forecasts(ros_context, spin_until) -> None:
+    """``adapt_regions``: the latched regions start as the card's (``adaptive`` set, nothing matured), then come
+    again once forecasts have matured against the later estimates: walkers at constant velocity, whose forecasts
+    are far better than the card's radii expect, shrink them."""
+    from dynoslam_common.qos import latched
+    from dynoslam_msgs.msg import CoverageRegions
+    from dynoslam_predictor.models import load_predictor
+
+    card = load_predictor('gat_stochastic').regions
+    node = MotionPredictorNode(context=ros_context, parameter_overrides=[
+        Parameter('model', value='gat_stochastic'), Parameter('adapt_regions', value=True),
+        Parameter('max_forecast_lag', value=0.0), Parameter('forecast_deadline', value=30.0),  # all samples
+    ])
+    probe = Node('probe', context=ros_context)
+    regions: list[CoverageRegions] = []
+    predictions: list[PredictionArray] = []
+    publisher = probe.create_publisher(AgentStateArray, 'slam/pedestrians', STEP_QOS)
+    probe.create_subscription(PredictionArray, 'predictions', predictions.append, STEP_QOS)
+    probe.create_subscription(CoverageRegions, 'predictions/coverage_regions', regions.append, latched())
+    try:
+        assert spin_until([node, probe], lambda: publisher.get_subscription_count() > 0 and len(regions) == 1)
+        first = regions[0]
+        assert first.adaptive and first.matured == 0
+        np.testing.assert_allclose(np.reshape(first.radii, card.radii.shape), card.radii, rtol=1e-12)
+        for step in range(12):
+            publisher.publish(pedestrians_message(step, 1, 2, 3))
+            assert spin_until([node, probe], lambda step=step: len(predictions) == step + 1)
+        assert spin_until([node, probe], lambda: len(regions) >= 2)
+        tracked = regions[-1]
+        assert tracked.adaptive and 0 < tracked.matured <= 3 * sum(range(1, 11))
+        radii = np.reshape(tracked.radii, card.radii.shape)
+        assert radii[0, 0] < card.radii[0, 0] and np.all(np.diff(radii, axis=1) >= 0.0)
+        assert np.allclose(radii[15:], card.radii[15:], rtol=1e-9)  # steps 16..20 have not matured yet
+        # forecasts from step 1 (two positions) to 11; step 1 of those of 1..10 matured, three walkers each:
+        assert node.online.tracker.matured[0] == 3 * 10 and node.online.tracker.matured[10] == 0
+    finally:
+        node.destroy_node()
+        probe.destroy_node()

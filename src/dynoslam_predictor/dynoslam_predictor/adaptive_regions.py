@@ -37,9 +37,10 @@ from dynoslam_predictor.calibration import (
     squared_mahalanobis,
 )
 
-DEFAULT_RATE = 1.0
-"""[1] change of log rho per matured tick and unit of (share of misses - (1 - p)): the fallback of a card whose
-regions carry no rate chosen on validation streams (``dynoslam calibrate --data ethucy`` chooses one per fold)."""
+DEFAULT_RATE = 0.2
+"""[1] change of log rho per matured tick and unit of (share of misses - (1 - p)) for a card whose regions carry
+no rate chosen on validation streams: the rate every ETH/UCY fold's validation files chose (``dynoslam calibrate
+--data ethucy`` chooses one per fold, docs/results/calibration_ethucy.md)."""
 RATES = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
 """The rates ``choose_rate`` compares on validation streams."""
 MAX_LOG_CHANGE = 3.0
@@ -262,23 +263,24 @@ class OnlineRegions:
         if self.last_ns is not None and time_ns == self.last_ns:
             return 0, [f'repeated stamp {time_ns * 1e-9:.3f} s: nothing matured again']
         self.last_ns = time_ns
+        seen = [(int(pedestrian), np.asarray(position, dtype=float)) for pedestrian, position in positions.items()]
+        seen = [(pedestrian, position) for pedestrian, position in seen
+                if position.shape == (2,) and np.isfinite(position).all()]
         used = 0
         for tick in self.pending:
             step, rest = divmod(time_ns - tick.time_ns + self.tolerance_ns, self.dt_ns)
             if step < 1 or step > len(tick.radii) or rest > 2 * self.tolerance_ns or step in tick.matured:
                 continue
             tick.matured.add(step)
-            d2 = []
-            for pedestrian, position in positions.items():
-                row = tick.ids.get(int(pedestrian))
-                position = np.asarray(position, dtype=float)
-                if row is None or position.shape != (2,) or not np.isfinite(position).all():
-                    continue
-                error = position - tick.means[row, step - 1]
-                d2.append(float(error @ tick.inverses[row, step - 1] @ error))
-            if d2:
-                used += self.tracker.update(step, np.array(d2), tick.radii[step - 1])
-                self.ticks += 1
+            pairs = [(tick.ids[pedestrian], position) for pedestrian, position in seen if pedestrian in tick.ids]
+            if not pairs:
+                continue
+            rows = np.array([row for row, _ in pairs])
+            errors = np.array([position for _, position in pairs]) - tick.means[rows, step - 1]
+            d2 = np.einsum('ni,nij,nj->n', errors, tick.inverses[rows, step - 1], errors)
+            folded = self.tracker.update(step, d2, tick.radii[step - 1])
+            used += folded
+            self.ticks += folded > 0
         self.pending = [t for t in self.pending  # a tick whose steps all matured or are past has nothing left
                         if len(t.matured) < len(t.radii)
                         and time_ns - t.time_ns < len(t.radii) * self.dt_ns + self.tolerance_ns]

@@ -23,7 +23,10 @@
 * Publishes the model's split-conformal coverage regions once, latched, on ``predictions/coverage_regions``
   (``dynoslam_msgs/CoverageRegions``: per step and nominal coverage the Mahalanobis radius of the published
   ellipse that covers it; empty for a model without them): a planner that needs a calibrated p-region reads it
-  instead of assuming the Gaussian radius.
+  instead of assuming the Gaussian radius. With ``adapt_regions`` the radii are tracked on this run's matured
+  forecasts (each forecast step's truth is the pedestrian's estimate when it comes due: ``adaptive_regions.
+  OnlineRegions``, at the card's ``adaptive_rate``) and republished, ``adaptive`` set, at most every
+  ``REGIONS_PERIOD_S`` while they move.
 
 The model is the ``model`` parameter (weights read with ``torch.load(weights_only=True)``); when it fails
 the node answers with CVM and logs a warning (:mod:`dynoslam_predictor.service`).
@@ -52,10 +55,11 @@ from dynoslam_common.prediction_messages import prediction_markers, predictions_
 from dynoslam_common.publisher_watch_hook import watch_publishers
 from dynoslam_common.qos import STEP_QOS, AnyPublisherSubscription, latched, publisher_events, reliable
 from dynoslam_common.readiness_hook import announce_when_matched
-from dynoslam_common.ros_time import from_stamp
+from dynoslam_common.ros_time import from_stamp, to_stamp
 from dynoslam_common.throttle import CauseThrottle, cause_of
 from dynoslam_msgs.msg import AgentStateArray, CoverageRegions, PredictionArray
 from dynoslam_msgs.srv import Predict
+from dynoslam_predictor.adaptive_regions import OnlineRegions
 from dynoslam_predictor.deadline import DeadlineConfig, SamplePolicy, skip_stale
 from dynoslam_predictor.histories import HistoryBuffer, history_length
 from dynoslam_predictor.interface import History, Predictor
@@ -71,6 +75,7 @@ WARM_UP_PEDESTRIANS = 15
 MAX_SERVICE_HORIZON = 100
 MAX_SERVICE_SAMPLES = 256
 ROBOT_POSES_KEPT = 50
+REGIONS_PERIOD_S = 1.0  # [s monotonic] tracked coverage regions republished at most this often
 
 
 def request_history(request: Predict.Request) -> tuple[list[int], History] | str:
@@ -90,17 +95,20 @@ def request_history(request: Predict.Request) -> tuple[list[int], History] | str
     return [int(h.id) for h in request.histories], History(padded(tracks, length), request.dt, robot_history)
 
 
-def regions_message(predictor: Predictor, stamp) -> CoverageRegions:
-    """The model's coverage regions as the latched ``predictions/coverage_regions`` message (empty: none)."""
+def regions_message(predictor: Predictor, stamp, online: OnlineRegions | None = None) -> CoverageRegions:
+    """The model's coverage regions as the latched ``predictions/coverage_regions`` message (empty: none); with
+    ``online``, the radii it tracks."""
     message = CoverageRegions(model=str(predictor.name))
     message.header.stamp = stamp
     message.header.frame_id = 'map'
-    regions = predictor.regions
+    regions = predictor.regions if online is None else online.regions
     if regions is not None:
         message.dt, message.steps = regions.dt, regions.steps
         message.num_samples = 0 if regions.provenance is None else regions.provenance.num_samples
         message.coverages = [float(c) for c in regions.coverages]
         message.radii = regions.radii.ravel().tolist()
+        message.adaptive = online is not None
+        message.matured = 0 if online is None else int(online.tracker.matured.sum())
     return message
 
 
@@ -148,8 +156,15 @@ class MotionPredictorNode(Node):
                 f"min_variance {p['min_variance']} m^2 is not the {regions.min_variance} m^2 the model's coverage "
                 'regions were fitted with: their radii hold for the latter (re-run dynoslam calibrate --save)'
             )
+        self.online = None
+        if p['adapt_regions'] and regions is not None:
+            self.online = OnlineRegions(regions, regions.adaptive_rate)
+            self.get_logger().info(f'coverage regions tracked on this run\'s matured forecasts at rate '
+                                   f'{self.online.tracker.rate:g} per tick')
+        self.regions_ticks, self.regions_ns = 0, 0  # what was last published, when [ns, monotonic]
         self.regions_publisher = self.create_publisher(CoverageRegions, 'predictions/coverage_regions', latched())
-        self.regions_publisher.publish(regions_message(self.core.predictor, self.get_clock().now().to_msg()))
+        self.regions_publisher.publish(regions_message(self.core.predictor, self.get_clock().now().to_msg(),
+                                                       self.online))
         logger = self.get_logger()
         self.inputs = [  # estimates from anyone: reliable, or best-effort once a best-effort publisher appears
             AnyPublisherSubscription(self, kind, topic, callback, STEP_QOS.depth, logger.error, logger.warning)
@@ -196,6 +211,9 @@ class MotionPredictorNode(Node):
             self.warn(warning)
         if not accepted:
             return
+        if self.online is not None:
+            for reason in self.online.observed(stamp, positions)[1]:
+                self.warn(reason)
         lag = max((self.get_clock().now().nanoseconds - stamp) * 1e-9, age)  # the clock may not have come yet
         if skip_stale(lag, self.params['max_forecast_lag'], info['source_timestamp'], self.busy_until_ns):
             self.warn(f'{lag:.2f} s behind the estimates: skipping the forecast of {stamp * 1e-9:.3f} s')
@@ -208,9 +226,24 @@ class MotionPredictorNode(Node):
             for warning in warnings:
                 self.warn(warning)
         self.outbox.publish((predictions_message(stamp, model, forecasts), self.markers(stamp, forecasts, samples)))
+        self.track_regions(stamp, model, forecasts, samples)
         if self.core.stochastic:
             self.policy.record(samples, time.perf_counter() - started)
             self.log_degraded(samples, age)
+
+    def track_regions(self, stamp: int, model: str, forecasts: list[PedestrianForecast], samples: int) -> None:
+        """With ``adapt_regions``: keep the model's full-sample forecasts for their truths to mature (the radii
+        hold for those: not for degraded or CVM-fallback ones), and republish the tracked radii at most every
+        REGIONS_PERIOD_S when they moved."""
+        if self.online is None:
+            return
+        if forecasts and model == self.core.predictor.name and samples == self.params['num_samples']:
+            self.online.forecasted(stamp, [f.pedestrian for f in forecasts], np.array([f.means for f in forecasts]),
+                                   np.array([f.covariances for f in forecasts]))
+        now_ns = time.monotonic_ns()
+        if self.online.ticks != self.regions_ticks and now_ns - self.regions_ns >= REGIONS_PERIOD_S * 1e9:
+            self.regions_publisher.publish(regions_message(self.core.predictor, to_stamp(stamp), self.online))
+            self.regions_ticks, self.regions_ns = self.online.ticks, now_ns
 
     def markers(
         self, stamp: int, forecasts: list[PedestrianForecast], samples: int
