@@ -210,7 +210,7 @@ def test_the_page_and_the_report_score_the_adaptive_regions_of_a_shifted_scene()
     assert len(checks) == 12 and [c.met for c in checks] == [False] * 6 + [True] * 6  # split, then adaptive
     assert all('adaptive' in c.goal for c in checks[6:]) and len(calibration_goal_checks([run], adaptive=True)) == 6
     (line,) = calibration_headline([run])
-    assert line.endswith('every level and horizon: no; regions tracked on the scene '
+    assert line.endswith('every level and horizon: no; regions tracked online '
                          + ' / '.join(f'{100 * tracked.horizons[1].adaptive_coverage[k]:.1f}' for k in (1, 2, 3))
                          + ' %, within at every level and horizon: yes).')
     (text,) = calibration_discussion([run])
@@ -279,3 +279,19 @@ def test_online_regions_survive_repeats_jumps_back_and_bad_positions() -> None:
     assert used == 0 and 'time jumped back' in reasons[0] and online.pending == []
     online.forecasted(0, [1], np.zeros((1, STEPS, 2)), np.zeros((1, STEPS, 2, 2)))  # singular: no score
     assert online.observed(dt_ns, {1: np.ones(2)})[0] == 0 and np.array_equal(online.regions.radii, before)
+
+
+def test_an_episode_with_the_nodes_adapt_regions_starts_from_the_card_and_scores_the_truth() -> None:
+    from dynoslam_experiments.calibration_report import CalibrationResult, with_online
+    from dynoslam_experiments.forecast_calibration import FULL_SENSING, episode_online
+    from dynoslam_predictor.models import load_predictor
+
+    card = load_predictor('gat_stochastic').regions
+    episode = episode_online(6000, 'gat_stochastic', None, 8, 20, FULL_SENSING)
+    assert episode.d2.shape[1] == 20 and episode.radii.shape == (len(episode.d2), 20, len(card.coverages))
+    assert len(episode.d2) > 100 and np.isfinite(episode.d2[:, 0]).mean() > 0.9
+    np.testing.assert_allclose(episode.radii[0], card.radii, rtol=1e-12)  # nothing matured at the first
+    assert not np.allclose(episode.radii[-1, 0], card.radii[0])  # step 1 tracked on the estimates since
+    assert np.all(np.diff(episode.radii, axis=2) >= 0.0)
+    empty = CalibrationResult('x', 0, ())
+    assert with_online(empty, episode.d2, episode.radii, card.coverages).horizons == ()

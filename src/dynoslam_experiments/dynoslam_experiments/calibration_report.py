@@ -154,6 +154,20 @@ def evaluate(name: str, test: ForecastErrors, calibration: CovarianceCalibration
     return CalibrationResult(name, len(test.errors), tuple(horizons))
 
 
+def with_online(result: CalibrationResult, d2: np.ndarray, radii: np.ndarray,
+                coverages: tuple[float, ...]) -> CalibrationResult:
+    """``result`` with the adaptive regions' coverage of other forecasts of the same held-out set: ``d2`` (M, T)
+    the truths' squared Mahalanobis distances, ``radii`` (M, T, C) the radii published with them."""
+    from dataclasses import replace
+
+    columns = {k: int(np.argmin(np.abs(np.asarray(coverages) - IDEAL[k]))) for k in LEVELS}
+    horizons = []
+    for horizon in result.horizons:
+        shares = coverage_of(d2[:, horizon.step - 1], radii[:, horizon.step - 1])
+        horizons.append(replace(horizon, adaptive_coverage={k: float(shares[columns[k]]) for k in LEVELS}))
+    return replace(result, horizons=tuple(horizons))
+
+
 def mean_result(name: str, results: Sequence[CalibrationResult]) -> CalibrationResult:
     """Fold average: every score the mean over ``results`` (ETH/UCY's convention)."""
 

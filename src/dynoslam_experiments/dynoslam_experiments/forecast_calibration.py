@@ -16,7 +16,7 @@ import logging
 import sys
 import tempfile
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -44,20 +44,13 @@ def episode_errors(seed: int, model: str, weights: Path | None, samples: int, ho
                    sensors: SensorConfig = FULL_SENSING) -> ForecastErrors:
     """Errors of ``model``'s uncalibrated forecasts over one generated episode (backend estimates as input, the
     detections re-sampled by ``sensors``)."""
-    from dynoslam_experiments.dataset import episode_path, generate_episode, load_recording
     from dynoslam_experiments.estimated import ExtractionConfig, episode_windows
     from dynoslam_predictor.models import load_predictor
 
     logging.getLogger('dynoslam_planner').setLevel(logging.ERROR)
     predictor = uncalibrated(load_predictor(model, weights))
     history_steps = history_length(predictor) - 1  # the flow head's: its frozen GAT's
-    agents, detections = generate_episode(seed)
-    with tempfile.TemporaryDirectory() as directory:
-        for name, table in (('agents', agents), ('detections', detections)):
-            path = episode_path(Path(directory), name, seed)
-            path.parent.mkdir(parents=True)
-            pq.write_table(table, path)
-        recording = load_recording(Path(directory), seed, sensors)
+    recording = _recording(seed, sensors)
     config = ExtractionConfig(history=history_steps, horizon=horizon, dt=predictor.dt)
     parts = []
     for number, (past, future, robot) in enumerate(episode_windows(recording, config)):
@@ -68,6 +61,98 @@ def episode_errors(seed: int, model: str, weights: Path | None, samples: int, ho
         return ForecastErrors(np.zeros((0, horizon, 2)), np.zeros((0, horizon, 2, 2)), predictor.dt, samples,
                               f'seed {seed}', np.zeros((0, history_steps + 1, 2)), np.zeros(0))
     return ForecastErrors.concatenate(parts)
+
+
+@dataclass(frozen=True)
+class OnlineEpisode:
+    """What the node's ``adapt_regions`` would have published over one episode, scored against the truth."""
+
+    d2: np.ndarray  # (M, T) squared Mahalanobis distance of the truth under the published covariance; NaN unknown
+    radii: np.ndarray  # (M, T, C) [1] the tracked radii published with each forecast
+
+
+def episode_online(seed: int, model: str, weights: Path | None, samples: int, horizon: int,
+                   sensors: SensorConfig = FULL_SENSING, rate: float | None = None,
+                   detected_only: bool = False) -> OnlineEpisode:
+    """One generated episode run through the backend as ``episode_errors`` does, with the node's
+    ``adapt_regions`` emulated: at every step the tracks' newest estimates mature the forecasts that come due
+    (``adaptive_regions.OnlineRegions``, restarted from the card's regions each episode: a deployment each),
+    every second step the tracks are forecast and published with the radii of the moment. The truth only
+    scores; the tracker sees the estimates, as the node does. ``detected_only``: only the estimates of
+    pedestrians detected at that step mature forecasts (``PedestrianEstimate.detected``; the node cannot:
+    ``slam/pedestrians`` does not say which were)."""
+    from dynoslam_backend.graph import BackendConfig
+    from dynoslam_backend.priors import track_histories
+    from dynoslam_backend.slam import DynamicSlam
+    from dynoslam_experiments.estimated import ExtractionConfig
+    from dynoslam_experiments.slam_evaluation import true_future
+    from dynoslam_predictor.adaptive_regions import OnlineRegions
+    from dynoslam_predictor.calibration import squared_mahalanobis
+    from dynoslam_predictor.models import load_predictor
+    from dynoslam_predictor.service import ServiceConfig
+
+    logging.getLogger('dynoslam_planner').setLevel(logging.ERROR)
+    predictor = load_predictor(model, weights)  # as the node publishes it: with the card's calibration, if any
+    if predictor.regions is None:
+        raise ValueError(f'{model} has no coverage regions to adapt')
+    online = OnlineRegions(predictor.regions, rate if rate is not None else predictor.regions.adaptive_rate)
+    recording = _recording(seed, sensors)
+    stride = ExtractionConfig().stride
+    length = history_length(predictor)
+    dt_ns = round(predictor.dt * 1e9)
+    slam = DynamicSlam(BackendConfig(), recording.truth[0].robot_pose)
+    min_variance = ServiceConfig().min_variance * np.eye(2)
+    d2, radii = [], []
+    for step, step_input in enumerate(recording.inputs):
+        estimate = slam.update(step_input)
+        tracks = track_histories(slam, estimate, length)
+        if tracks is None:
+            continue
+        detected = {p.pedestrian for p in estimate.pedestrians if p.detected or not detected_only}
+        online.observed(step * dt_ns, {pedestrian: position for pedestrian, position
+                                       in zip(tracks.ids, tracks.positions[:, -1], strict=True)
+                                       if pedestrian in detected})
+        if step % stride or step + 1 >= len(recording.truth):
+            continue
+        forecast = predictor.predict(History(tracks.positions, predictor.dt, tracks.robot[-2:]), horizon, samples,
+                                     1000 * seed + step)
+        published = forecast.covariances + min_variance
+        radii.append(np.broadcast_to([online.tracker.radii(h) for h in range(1, horizon + 1)],
+                                     (len(tracks.ids), horizon, len(online.regions.coverages))))
+        online.forecasted(step * dt_ns, tracks.ids, forecast.means, published)
+        future = np.array([true_future(recording, step, pedestrian, horizon) for pedestrian in tracks.ids])
+        errors = future - forecast.means
+        known = np.isfinite(errors).all(axis=2)
+        scores = np.full(known.shape, np.nan)
+        scores[known] = squared_mahalanobis(errors[known], published[known])
+        d2.append(scores)
+    coverages = len(online.regions.coverages)
+    if not d2:
+        return OnlineEpisode(np.zeros((0, horizon)), np.zeros((0, horizon, coverages)))
+    return OnlineEpisode(np.concatenate(d2), np.concatenate(radii))
+
+
+def _recording(seed: int, sensors: SensorConfig):
+    """The generated episode ``seed``'s recording under ``sensors``."""
+    from dynoslam_experiments.dataset import episode_path, generate_episode, load_recording
+
+    agents, detections = generate_episode(seed)
+    with tempfile.TemporaryDirectory() as directory:
+        for name, table in (('agents', agents), ('detections', detections)):
+            path = episode_path(Path(directory), name, seed)
+            path.parent.mkdir(parents=True)
+            pq.write_table(table, path)
+        return load_recording(Path(directory), seed, sensors)
+
+
+def online_episodes(model: str, seeds: Sequence[int], samples: int, horizon: int = 20, weights: Path | None = None,
+                    workers: int = 1, sensors: SensorConfig = FULL_SENSING, detected_only: bool = False
+                    ) -> OnlineEpisode:
+    """``episode_online`` over ``seeds`` (each its own deployment), concatenated (progress on stderr)."""
+    job = functools.partial(episode_online, model=model, weights=weights, samples=samples, horizon=horizon,
+                            sensors=sensors, detected_only=detected_only)
+    parts = list(tqdm(imap_episodes(job, seeds, workers), total=len(seeds), desc='online', file=sys.stderr))
+    return OnlineEpisode(np.concatenate([p.d2 for p in parts]), np.concatenate([p.radii for p in parts]))
 
 
 def simulated_errors(

@@ -38,8 +38,8 @@ def calibration_goal_checks(runs: Sequence[CalibrationRun], adaptive: bool = Fal
                 ideal = IDEAL_COVERAGE[level]
                 share = horizon.adaptive_coverage[level]
                 checks.append(GoalCheck(
-                    f'{_where(run)}: adaptive conformal region of {100 * ideal:.1f} % ({level}σ, tracked on the '
-                    f'held-out scene), {horizon.label}, coverage = {100 * ideal:.1f} ± {100 * tolerance:.0f} %',
+                    f'{_where(run)}: adaptive conformal region of {100 * ideal:.1f} % ({level}σ, tracked online), '
+                    f'{horizon.label}, coverage = {100 * ideal:.1f} ± {100 * tolerance:.0f} %',
                     f'{100 * share:.1f} %', abs(share - ideal) <= tolerance))
     return checks
 
@@ -85,9 +85,10 @@ def calibration_section(runs: Sequence[CalibrationRun]) -> list[str]:
         'nominal coverage, the split-conformal radius of the published ellipse fitted on validation forecasts '
         '(`calibration.CoverageRegions`, the card\'s `coverage_regions`; a planner asks '
         '`predictor.regions.radius(step, p)` for its chance constraint). Coverage on held-out forecasts, the '
-        'ellipse of the published covariance / the region of the same nominal coverage / on ETH/UCY, the region '
-        'tracked online on the held-out scene\'s matured forecasts (`adaptive_regions.AdaptiveRegions`, at the rate '
-        f'chosen on the fold\'s validation files; replayed causally). Written by {commands}.',
+        'ellipse of the published covariance / the region of the same nominal coverage / the region tracked online '
+        'on the matured forecasts (`adaptive_regions`; ETH/UCY: on the held-out scene\'s observed positions at the '
+        'rate chosen on the fold\'s validation files, replayed causally; simulated with `--adapt`: the node\'s '
+        f'`adapt_regions` on the backend\'s estimates, each episode from the card\'s). Written by {commands}.',
         '',
         _table(header, rows),
         '',
@@ -122,7 +123,7 @@ def _adaptive_clause(run: CalibrationRun, horizon) -> str:
         return ''
     met = all(check.met for check in calibration_goal_checks([run], adaptive=True))
     tracked = ' / '.join(f'{100 * horizon.adaptive_coverage[k]:.1f}' for k in SIGMA_LEVELS)
-    return f'; regions tracked on the scene {tracked} %, within at every level and horizon: {"yes" if met else "no"}'
+    return f'; regions tracked online {tracked} %, within at every level and horizon: {"yes" if met else "no"}'
 
 
 def calibration_discussion(runs: Sequence[CalibrationRun]) -> list[str]:
@@ -153,6 +154,6 @@ def calibration_discussion(runs: Sequence[CalibrationRun]) -> list[str]:
     tracked = [(run, all(check.met for check in checks)) for run in runs
                if (checks := calibration_goal_checks([run], adaptive=True))]
     for run, ok in tracked:
-        text += (f'; tracked online on the held-out scene\'s matured forecasts (adaptive regions) they '
+        text += (f'; tracked online on the matured forecasts (adaptive regions) they '
                  f'{"cover every level within the tolerance" if ok else "still miss some level"} for {_where(run)}')
     return [text + '.']

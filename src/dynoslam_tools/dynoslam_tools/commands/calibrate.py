@@ -87,6 +87,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--test-sensing', choices=('full', 'degraded'), default='full',
                         help='sim: the held-out episodes\' sensing (the fit is always on full sensing): degraded is '
                              'the report\'s 120° field of view with 30 %% misses')
+    parser.add_argument('--adapt', action='store_true',
+                        help="sim: also run the node's adapt_regions on each held-out episode (the card's regions "
+                             "tracked on the backend's estimates as forecasts come due; each episode from the card's)")
     parser.add_argument('--samples', type=positive_int, default=32, help='Monte-Carlo samples (the service default)')
     parser.add_argument('--method', choices=METHODS, default=None,
                         help='the covariance calibration fitted (default: axes+context on sim, axes on ethucy, '
@@ -153,6 +156,17 @@ def _sim(args: argparse.Namespace) -> tuple[list, list[str], dict]:
                             cache=cache, sensors=test_sensors)
     name = f'seeds {test_seeds[0]}-{test_seeds[-1]}' + ('' if args.test_sensing == 'full' else ', degraded sensing')
     result = evaluate(name, test, calibration, SIM_STEPS, regions)
+    if args.adapt:
+        import numpy as np
+
+        from dynoslam_experiments.calibration_report import with_online
+        from dynoslam_experiments.forecast_calibration import online_episodes
+
+        print(f'[calibrate] adapt_regions: held-out seeds {test_seeds[0]}-{test_seeds[-1]}', file=sys.stderr)
+        online = online_episodes(args.model, test_seeds, args.samples, weights=args.weights, workers=args.workers,
+                                 sensors=test_sensors)
+        result = with_online(result, online.d2, online.radii, regions.coverages)
+        args.online_forecasts = int(np.isfinite(online.d2[:, 0]).sum())
     args.regions = {name: regions}
     if args.compare:
         args.comparison = [(method, evaluate(name, test, fit_method(calibration_errors, method), SIM_STEPS))
@@ -262,6 +276,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.save and args.test_sensing != 'full':
         raise SystemExit('--save stores the fit with the command that scores it: use --test-sensing full')
     args.comparison, args.regions, args.rates = [], {}, {}
+    if args.adapt and args.data != 'sim':
+        raise SystemExit('--adapt is for --data sim (ETH/UCY always scores its adaptive regions)')
     results, notes, extra = (_sim if args.data == 'sim' else _ethucy)(args)
     headline = results[-1]
     met = all(all(h.met().values()) for h in headline.horizons)
@@ -384,7 +400,10 @@ def _page(args, results: list, notes: list[str], met: bool, load: float) -> str:
 
 
 def _adaptive(args, results: list) -> list[str]:
-    """The adaptive regions' section (ETH/UCY: the validation files are streams to choose the rate on)."""
+    """The adaptive regions' section (ETH/UCY: the validation files are streams to choose the rate on; sim with
+    ``--adapt``: the node's adapt_regions on each held-out episode)."""
+    if args.adapt:
+        return _adapted_episodes(args, results)
     if not args.rates:
         return []
     from dynoslam_experiments.calibration_report import adaptive_table, goal_lines
@@ -424,6 +443,33 @@ def _adaptive(args, results: list) -> list[str]:
         'Coverage on the held-out scenes, the split-conformal region → the adaptive one:',
         '',
         *adaptive_table(results, {fold: choice.rate for fold, choice in args.rates.items()}),
+        '',
+        *goal_lines(headline, adaptive=True),
+        '',
+        f'All levels at all horizons, adaptive regions: **{"met" if verdict else "not met"}**.',
+        '',
+    ]
+
+
+def _adapted_episodes(args, results: list) -> list[str]:
+    """Sim with ``--adapt``: the split-conformal regions against the ones the node's adapt_regions tracks."""
+    from dynoslam_experiments.calibration_report import adaptive_table, goal_lines
+    from dynoslam_predictor.adaptive_regions import DEFAULT_RATE
+
+    headline = results[-1]
+    verdict = adaptive_verdict(headline)
+    return [
+        '## Adaptive regions fed by the backend\'s estimates (the node\'s `adapt_regions`)',
+        '',
+        'Each held-out episode is run again with the `motion_predictor` node\'s `adapt_regions` emulated '
+        '(`forecast_calibration.episode_online`): the card\'s regions, restarted each episode, tracked at rate '
+        f'{DEFAULT_RATE:g} per tick (`adaptive_regions.DEFAULT_RATE`: the simulated card has no validation streams '
+        'to choose one on) by `adaptive_regions.OnlineRegions`, whose truths are the tracks\' newest *estimates* '
+        'when each forecast step comes due (what the node has); the coverage is of the true positions. '
+        f'{getattr(args, "online_forecasts", 0)} forecasts (every 2nd step, their own Monte-Carlo draws). The '
+        'split-conformal region → the adaptive one:',
+        '',
+        *adaptive_table(results, {}),
         '',
         *goal_lines(headline, adaptive=True),
         '',
