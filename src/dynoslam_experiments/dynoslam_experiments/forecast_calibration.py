@@ -72,15 +72,12 @@ class OnlineEpisode:
 
 
 def episode_online(seed: int, model: str, weights: Path | None, samples: int, horizon: int,
-                   sensors: SensorConfig = FULL_SENSING, rate: float | None = None,
-                   detected_only: bool = False) -> OnlineEpisode:
+                   sensors: SensorConfig = FULL_SENSING, rate: float | None = None) -> OnlineEpisode:
     """One generated episode run through the backend as ``episode_errors`` does, with the node's
     ``adapt_regions`` emulated: at every step the tracks' newest estimates mature the forecasts that come due
     (``adaptive_regions.OnlineRegions``, restarted from the card's regions each episode: a deployment each),
     every second step the tracks are forecast and published with the radii of the moment. The truth only
-    scores; the tracker sees the estimates, as the node does. ``detected_only``: only the estimates of
-    pedestrians detected at that step mature forecasts (``PedestrianEstimate.detected``; the node cannot:
-    ``slam/pedestrians`` does not say which were)."""
+    scores; the tracker sees the estimates, as the node does."""
     from dynoslam_backend.graph import BackendConfig
     from dynoslam_backend.priors import track_histories
     from dynoslam_backend.slam import DynamicSlam
@@ -104,14 +101,10 @@ def episode_online(seed: int, model: str, weights: Path | None, samples: int, ho
     min_variance = ServiceConfig().min_variance * np.eye(2)
     d2, radii = [], []
     for step, step_input in enumerate(recording.inputs):
-        estimate = slam.update(step_input)
-        tracks = track_histories(slam, estimate, length)
+        tracks = track_histories(slam, slam.update(step_input), length)
         if tracks is None:
             continue
-        detected = {p.pedestrian for p in estimate.pedestrians if p.detected or not detected_only}
-        online.observed(step * dt_ns, {pedestrian: position for pedestrian, position
-                                       in zip(tracks.ids, tracks.positions[:, -1], strict=True)
-                                       if pedestrian in detected})
+        online.observed(step * dt_ns, dict(zip(tracks.ids, tracks.positions[:, -1], strict=True)))
         if step % stride or step + 1 >= len(recording.truth):
             continue
         forecast = predictor.predict(History(tracks.positions, predictor.dt, tracks.robot[-2:]), horizon, samples,
@@ -146,11 +139,10 @@ def _recording(seed: int, sensors: SensorConfig):
 
 
 def online_episodes(model: str, seeds: Sequence[int], samples: int, horizon: int = 20, weights: Path | None = None,
-                    workers: int = 1, sensors: SensorConfig = FULL_SENSING, detected_only: bool = False
-                    ) -> OnlineEpisode:
+                    workers: int = 1, sensors: SensorConfig = FULL_SENSING) -> OnlineEpisode:
     """``episode_online`` over ``seeds`` (each its own deployment), concatenated (progress on stderr)."""
     job = functools.partial(episode_online, model=model, weights=weights, samples=samples, horizon=horizon,
-                            sensors=sensors, detected_only=detected_only)
+                            sensors=sensors)
     parts = list(tqdm(imap_episodes(job, seeds, workers), total=len(seeds), desc='online', file=sys.stderr))
     return OnlineEpisode(np.concatenate([p.d2 for p in parts]), np.concatenate([p.radii for p in parts]))
 
