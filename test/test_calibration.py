@@ -260,6 +260,20 @@ def test_the_calibrate_command_records_a_reproducible_command_and_maps_methods(m
                                                                 (True, True)]
 
 
+def test_cached_ethucy_errors_are_keyed_by_the_model_and_its_weights(tmp_path) -> None:
+    """The ETH/UCY ``--cache`` files of the stochastic GAT are not the flow's (a run of the flow once read them)."""
+    from dynoslam_tools.commands.calibrate import ethucy_cache_path
+
+    gat = ethucy_cache_path(tmp_path, 'gat_stochastic', 'ETH', 'val', 32, 2)
+    assert gat == ethucy_cache_path(tmp_path, 'gat_stochastic', 'ETH', 'val', 32, 2) and gat.parent.name == 'ethucy'
+    others = {ethucy_cache_path(tmp_path, 'gat_flow', 'ETH', 'val', 32, 2),
+              ethucy_cache_path(tmp_path, 'gat_stochastic', 'HOTEL', 'val', 32, 2),
+              ethucy_cache_path(tmp_path, 'gat_stochastic', 'ETH', 'test', 32, 2),
+              ethucy_cache_path(tmp_path, 'gat_stochastic', 'ETH', 'val', 16, 2),
+              ethucy_cache_path(tmp_path, 'gat_stochastic', 'ETH', 'val', 32, 1)}
+    assert gat not in others and len(others) == 5
+
+
 def test_cached_forecast_errors_are_keyed_by_the_weights(tmp_path) -> None:
     """``--cache`` files of other weights (or another backend: ``estimated.code_fingerprint``) are not reused."""
     from dynoslam_experiments import forecast_calibration

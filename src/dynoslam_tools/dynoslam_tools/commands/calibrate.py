@@ -193,6 +193,19 @@ def test_sensing(name: str):
     return FULL_SENSING if name == 'full' else replace(FULL_SENSING, **DEGRADED_SENSING)
 
 
+def ethucy_cache_path(cache: Path, model: str, fold: str, part: str, samples: int, stride: int) -> Path:
+    """Where ``--cache`` keeps one fold's ETH/UCY forecast errors: keyed by the model and a hash of its weights
+    (before Dec 25 only by fold, part, samples and stride, so the flow read the stochastic GAT's errors)."""
+    import hashlib
+
+    from dynoslam_common.models import ModelName
+    from dynoslam_predictor.ethucy import weights_dir
+
+    weights = weights_dir(fold) / f'{ModelName.parse(model).network}.pt'
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()[:12]
+    return cache / 'ethucy' / f'{model}_{fold}_{part}_{samples}_{stride}_{digest}.npz'
+
+
 def _ethucy(args: argparse.Namespace) -> tuple[list, list[str], dict]:
     from dynoslam_common.models import ModelName
     from dynoslam_experiments.calibration_report import evaluate, mean_result
@@ -212,7 +225,8 @@ def _ethucy(args: argparse.Namespace) -> tuple[list, list[str], dict]:
         predictor = uncalibrated(load_predictor(args.model, weights_dir(fold), dt=DT))
 
         def errors(part: str, files: tuple[str, ...], stride: int, predictor=predictor, fold=fold) -> ForecastErrors:
-            path = None if args.cache is None else args.cache / 'ethucy' / f'{fold}_{part}_{args.samples}_{stride}.npz'
+            path = None if args.cache is None else ethucy_cache_path(args.cache, args.model, fold, part, args.samples,
+                                                                      stride)
             if path is not None and path.is_file():
                 cached = ForecastErrors.load(path)
                 if cached.issued is not None:  # kept before the forecasts had their issue times: computed again
