@@ -295,3 +295,28 @@ def test_an_episode_with_the_nodes_adapt_regions_starts_from_the_card_and_scores
     assert np.all(np.diff(episode.radii, axis=2) >= 0.0)
     empty = CalibrationResult('x', 0, ())
     assert with_online(empty, episode.d2, episode.radii, card.coverages).horizons == ()
+
+
+def test_the_calibrate_page_shows_the_rate_choice_and_decides_the_adaptive_verdict() -> None:
+    from argparse import Namespace
+    from dataclasses import replace
+
+    from dynoslam_experiments.calibration_report import evaluate
+    from dynoslam_predictor.adaptive_regions import RateChoice
+    from dynoslam_predictor.calibration import fit_regions
+    from dynoslam_tools.commands.calibrate import _adaptive
+
+    rng = np.random.default_rng(8)
+    other_scenes, scene = streams(rng, [1.0, 1.0], 1500), streams(rng, [2.0], 3000)
+    regions = replace(fit_regions(other_scenes, other_scenes.covariances, False), adaptive_rate=0.1)
+    steps = {'0.4s': 1, '0.8s': 2}
+    good = evaluate('ETH', scene, None, steps, regions)
+    slow = evaluate('ETH', scene, None, steps, replace(regions, adaptive_rate=1e-4))  # cannot catch up
+    choice = RateChoice(0.1, {0.05: 0.21, 0.1: 0.2}, {0.05: 0.09, 0.1: 0.05}, 3)
+    args = Namespace(adapt=False, rates={'ETH': choice})
+    page = '\n'.join(_adaptive(args, [good]))
+    assert '| ETH | 3 | 0.2100 (9.0) | **0.2000 (5.0)** |' in page
+    assert page.rstrip().endswith('adaptive regions: **met**.')
+    assert '| ETH | 0.1 | 0.4s |' in page  # the coverage table names the fold's rate
+    assert _adaptive(args, [slow])[-2].endswith('adaptive regions: **not met**.')
+    assert _adaptive(Namespace(adapt=False, rates={}), [good]) == []  # sim without --adapt: no section
