@@ -228,9 +228,7 @@ def _ethucy(args: argparse.Namespace) -> tuple[list, list[str], dict]:
             path = None if args.cache is None else ethucy_cache_path(args.cache, args.model, fold, part, args.samples,
                                                                       stride)
             if path is not None and path.is_file():
-                cached = ForecastErrors.load(path)
-                if cached.issued is not None:  # kept before the forecasts had their issue times: computed again
-                    return cached
+                return ForecastErrors.load(path)
             found = scene_errors(predictor, load_files(files, data_dir), args.samples, stride=stride)
             if path is not None:
                 path.parent.mkdir(parents=True, exist_ok=True)
