@@ -291,7 +291,8 @@ def test_an_episode_with_the_nodes_adapt_regions_starts_from_the_card_and_scores
     assert episode.d2.shape[1] == 20 and episode.radii.shape == (len(episode.d2), 20, len(card.coverages))
     assert len(episode.d2) > 100 and np.isfinite(episode.d2[:, 0]).mean() > 0.9
     np.testing.assert_allclose(episode.radii[0], card.radii, rtol=1e-12)  # nothing matured at the first
-    assert not np.allclose(episode.radii[-1, 0], card.radii[0])  # step 1 tracked on the estimates since
+    assert not np.allclose(episode.radii[-1, 9], card.radii[9])  # 1 s ahead: tracked on the estimates since
+    np.testing.assert_allclose(episode.radii[-1, :9], card.radii[:9], rtol=1e-12)  # nearer: the card's
     assert np.all(np.diff(episode.radii, axis=2) >= 0.0)
     empty = CalibrationResult('x', 0, ())
     assert with_online(empty, episode.d2, episode.radii, card.coverages).horizons == ()
@@ -320,3 +321,21 @@ def test_the_calibrate_page_shows_the_rate_choice_and_decides_the_adaptive_verdi
     assert '| ETH | 0.1 | 0.4s |' in page  # the coverage table names the fold's rate
     assert _adaptive(args, [slow])[-2].endswith('adaptive regions: **not met**.')
     assert _adaptive(Namespace(adapt=False, rates={}), [good]) == []  # sim without --adapt: no section
+
+
+def test_online_regions_leave_the_steps_before_the_first_alone() -> None:
+    from dynoslam_experiments.calibration_report import step_coverage_table
+    from dynoslam_predictor.adaptive_regions import OnlineRegions
+
+    dt_ns = round(DT * 1e9)
+    online = OnlineRegions(gaussian_regions(), rate=0.5, first_step=2)
+    for tick in range(6):
+        online.observed(tick * dt_ns, {1: np.array([9.0, 0.0])})  # far off: every level misses
+        online.forecasted(tick * dt_ns, [1], np.zeros((1, STEPS, 2)), np.broadcast_to(np.eye(2), (1, STEPS, 2, 2)))
+    assert np.allclose(online.regions.radii[0], GAUSSIAN_RADII, rtol=1e-12)  # step 1: the card's
+    assert np.all(online.regions.radii[1] > GAUSSIAN_RADII) and online.tracker.matured.tolist() == [0, 4]
+    assert len(online.pending) == 2  # the last two ticks' step 2 has not come due
+    d2 = np.full((4, STEPS), 4.0)
+    radii = np.broadcast_to(GAUSSIAN_RADII * 3.0, (4, STEPS, len(REGION_COVERAGES)))
+    rows = step_coverage_table(d2, radii, gaussian_regions(), [1, 2])
+    assert rows[2].startswith('| 1 (0.4 s) | 0.0 % → 100.0 % | 100.0 % → 100.0 % |')  # d = 2: outside 1 sigma only

@@ -231,8 +231,10 @@ def test_with_adapt_regions_the_node_tracks_the_radii_on_matured_forecasts(ros_c
     card = load_predictor('gat_stochastic').regions
     node = MotionPredictorNode(context=ros_context, parameter_overrides=[
         Parameter('model', value='gat_stochastic'), Parameter('adapt_regions', value=True),
+        Parameter('adapt_regions_from', value=0.1),  # every step (the default leaves the first 0.9 s alone)
         Parameter('max_forecast_lag', value=0.0), Parameter('forecast_deadline', value=30.0),  # all samples
     ])
+    assert node.online.first_step == 1
     probe = Node('probe', context=ros_context)
     regions: list[CoverageRegions] = []
     predictions: list[PredictionArray] = []
@@ -258,3 +260,18 @@ def test_with_adapt_regions_the_node_tracks_the_radii_on_matured_forecasts(ros_c
     finally:
         node.destroy_node()
         probe.destroy_node()
+
+
+def test_the_nodes_adapt_regions_from_default_is_the_cores() -> None:
+    """One value: the yaml's default ``adapt_regions_from`` is ``adaptive_regions.ADAPT_FROM_S``, which the
+    in-process emulation (``forecast_calibration.episode_online``) uses."""
+    from pathlib import Path
+
+    import yaml
+
+    import dynoslam_predictor
+    from dynoslam_predictor.adaptive_regions import ADAPT_FROM_S
+
+    path = Path(dynoslam_predictor.__file__).parent / 'config' / 'motion_predictor.yaml'
+    defaults = yaml.safe_load(path.read_text())['motion_predictor']['ros__parameters']
+    assert defaults['adapt_regions_from'] == ADAPT_FROM_S and defaults['adapt_regions'] is False

@@ -263,6 +263,21 @@ def adaptive_table(results: Sequence[CalibrationResult], rates: Mapping[str, flo
     return lines
 
 
+def step_coverage_table(d2: np.ndarray, radii: np.ndarray, regions: CoverageRegions, steps: Sequence[int]
+                        ) -> list[str]:
+    """Markdown rows: per forecast step of ``steps``, the coverage of the card's ``regions`` → of the tracked
+    ``radii`` (M, T, C) for the same forecasts' truths ``d2`` (M, T), at every sigma level."""
+    columns = {k: int(np.argmin(np.abs(np.asarray(regions.coverages) - IDEAL[k]))) for k in LEVELS}
+    levels = ' | '.join(f'{k}{SIGMA} ({_percent(IDEAL[k])})' for k in LEVELS)
+    lines = [f'| forecast step | {levels} |', '|---' * (1 + len(LEVELS)) + '|']
+    for step in steps:
+        fixed = coverage_of(d2[:, step - 1], np.broadcast_to(regions.radii[step - 1], radii[:, step - 1].shape))
+        tracked = coverage_of(d2[:, step - 1], radii[:, step - 1])
+        cells = [f'{_percent(fixed[columns[k]])} → {_percent(tracked[columns[k]])}' for k in LEVELS]
+        lines.append(f'| {step} ({step * regions.dt:.1f} s) | {" | ".join(cells)} |')
+    return lines
+
+
 def table(results: Sequence[CalibrationResult]) -> list[str]:
     """Markdown rows: per result and horizon, coverage at every level, NLL and energy score before → after."""
     levels = ' | '.join(f'{k}{SIGMA} ({_percent(IDEAL[k])})' for k in LEVELS)

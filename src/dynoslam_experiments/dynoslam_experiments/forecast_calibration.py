@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import logging
+import math
 import sys
 import tempfile
 from collections.abc import Sequence
@@ -75,7 +76,8 @@ def episode_online(seed: int, model: str, weights: Path | None, samples: int, ho
                    sensors: SensorConfig = FULL_SENSING, rate: float | None = None) -> OnlineEpisode:
     """One generated episode run through the backend as ``episode_errors`` does, with the node's
     ``adapt_regions`` emulated: at every step the tracks' newest estimates mature the forecasts that come due
-    (``adaptive_regions.OnlineRegions``, restarted from the card's regions each episode: a deployment each),
+    (``adaptive_regions.OnlineRegions``, restarted from the card's regions each episode: a deployment each;
+    the steps ``ADAPT_FROM_S`` ahead and beyond, as the node's default ``adapt_regions_from``),
     every second step the tracks are forecast and published with the radii of the moment. The truth only
     scores; the tracker sees the estimates, as the node does."""
     from dynoslam_backend.graph import BackendConfig
@@ -83,7 +85,7 @@ def episode_online(seed: int, model: str, weights: Path | None, samples: int, ho
     from dynoslam_backend.slam import DynamicSlam
     from dynoslam_experiments.estimated import ExtractionConfig
     from dynoslam_experiments.slam_evaluation import true_future
-    from dynoslam_predictor.adaptive_regions import OnlineRegions
+    from dynoslam_predictor.adaptive_regions import ADAPT_FROM_S, OnlineRegions
     from dynoslam_predictor.calibration import squared_mahalanobis
     from dynoslam_predictor.models import load_predictor
     from dynoslam_predictor.service import ServiceConfig
@@ -92,7 +94,9 @@ def episode_online(seed: int, model: str, weights: Path | None, samples: int, ho
     predictor = load_predictor(model, weights)  # as the node publishes it: with the card's calibration, if any
     if predictor.regions is None:
         raise ValueError(f'{model} has no coverage regions to adapt')
-    online = OnlineRegions(predictor.regions, rate if rate is not None else predictor.regions.adaptive_rate)
+    first_step = max(math.ceil(ADAPT_FROM_S / predictor.regions.dt - 1e-9), 1)  # the node's default
+    online = OnlineRegions(predictor.regions, rate if rate is not None else predictor.regions.adaptive_rate,
+                           first_step=first_step)
     recording = _recording(seed, sensors)
     stride = ExtractionConfig().stride
     length = history_length(predictor)

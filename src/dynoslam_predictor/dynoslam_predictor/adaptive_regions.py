@@ -43,6 +43,12 @@ no rate chosen on validation streams: the rate every ETH/UCY fold's validation f
 --data ethucy`` chooses one per fold, docs/results/calibration_ethucy.md)."""
 RATES = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0)
 """The rates ``choose_rate`` compares on validation streams."""
+ADAPT_FROM_S = 1.0
+"""[s] the node tracks the radii of forecast steps this far ahead and beyond; nearer ones keep the card's. Its
+truths are the tracks' later *estimates*, which at short horizons share the forecast's input error: fed at every
+step, the tracked 0.1 s radii shrank until they covered 22.4 / 74.7 / 99.6 % of the true positions at the 1-, 2-
+and 3-sigma levels (card's: 43.3 / 91.4 / 99.7 %) on 20 held-out episodes, full sensing; from 1 s on the two
+agreed (39.0 / 87.1 / 99.2 against 39.1 / 87.4 / 99.3 %; a scratch run, Dec 25)."""
 MAX_LOG_CHANGE = 3.0
 """|log rho - log rho_prior| at most: no stream of misses, however long, takes a radius 20 times from the card's."""
 
@@ -223,8 +229,10 @@ class OnlineRegions:
     (returned as a reason by ``observed``).
     """
 
-    def __init__(self, prior: CoverageRegions, rate: float | None = None, tolerance: float = 0.25) -> None:
+    def __init__(self, prior: CoverageRegions, rate: float | None = None, tolerance: float = 0.25,
+                 first_step: int = 1) -> None:
         self.tracker = AdaptiveRegions(prior, DEFAULT_RATE if rate is None else rate)
+        self.first_step = max(int(first_step), 1)  # steps before it keep the card's radii
         self.dt_ns = round(prior.dt * 1e9)
         self.tolerance_ns = round(tolerance * prior.dt * 1e9)
         self.pending: list[_Pending] = []
@@ -269,7 +277,8 @@ class OnlineRegions:
         used = 0
         for tick in self.pending:
             step, rest = divmod(time_ns - tick.time_ns + self.tolerance_ns, self.dt_ns)
-            if step < 1 or step > len(tick.radii) or rest > 2 * self.tolerance_ns or step in tick.matured:
+            if step < self.first_step or step > len(tick.radii) or rest > 2 * self.tolerance_ns \
+                    or step in tick.matured:
                 continue
             tick.matured.add(step)
             pairs = [(tick.ids[pedestrian], position) for pedestrian, position in seen if pedestrian in tick.ids]
@@ -282,6 +291,6 @@ class OnlineRegions:
             used += folded
             self.ticks += folded > 0
         self.pending = [t for t in self.pending  # a tick whose steps all matured or are past has nothing left
-                        if len(t.matured) < len(t.radii)
+                        if len(t.matured) < len(t.radii) - self.first_step + 1
                         and time_ns - t.time_ns < len(t.radii) * self.dt_ns + self.tolerance_ns]
         return used, reasons

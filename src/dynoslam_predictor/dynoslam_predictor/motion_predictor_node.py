@@ -25,8 +25,9 @@
   ellipse that covers it; empty for a model without them): a planner that needs a calibrated p-region reads it
   instead of assuming the Gaussian radius. With ``adapt_regions`` the radii are tracked on this run's matured
   forecasts (each forecast step's truth is the pedestrian's estimate when it comes due: ``adaptive_regions.
-  OnlineRegions``, at the card's ``adaptive_rate``) and republished, ``adaptive`` set, at most every
-  ``REGIONS_PERIOD_S`` while they move.
+  OnlineRegions``, at the card's ``adaptive_rate``; only the steps ``adapt_regions_from`` seconds ahead and
+  beyond, nearer ones keep the card's: ``adaptive_regions.ADAPT_FROM_S``) and republished, ``adaptive`` set,
+  at most every ``REGIONS_PERIOD_S`` while they move.
 
 The model is the ``model`` parameter (weights read with ``torch.load(weights_only=True)``); when it fails
 the node answers with CVM and logs a warning (:mod:`dynoslam_predictor.service`).
@@ -158,9 +159,10 @@ class MotionPredictorNode(Node):
             )
         self.online = None
         if p['adapt_regions'] and regions is not None:
-            self.online = OnlineRegions(regions, regions.adaptive_rate)
+            first_step = max(math.ceil(p['adapt_regions_from'] / regions.dt - 1e-9), 1)
+            self.online = OnlineRegions(regions, regions.adaptive_rate, first_step=first_step)
             self.get_logger().info(f'coverage regions tracked on this run\'s matured forecasts at rate '
-                                   f'{self.online.tracker.rate:g} per tick')
+                                   f'{self.online.tracker.rate:g} per tick, from step {first_step}')
         self.regions_ticks, self.regions_ns = 0, 0  # what was last published, when [ns, monotonic]
         self.regions_publisher = self.create_publisher(CoverageRegions, 'predictions/coverage_regions', latched())
         self.regions_publisher.publish(regions_message(self.core.predictor, self.get_clock().now().to_msg(),

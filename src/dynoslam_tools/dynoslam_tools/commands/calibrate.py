@@ -167,6 +167,7 @@ def _sim(args: argparse.Namespace) -> tuple[list, list[str], dict]:
                                  sensors=test_sensors)
         result = with_online(result, online.d2, online.radii, regions.coverages)
         args.online_forecasts = int(np.isfinite(online.d2[:, 0]).sum())
+        args.online, args.online_regions = online, regions
     args.regions = {name: regions}
     if args.compare:
         args.comparison = [(method, evaluate(name, test, fit_method(calibration_errors, method), SIM_STEPS))
@@ -465,11 +466,13 @@ def _adaptive(args, results: list) -> list[str]:
 
 def _adapted_episodes(args, results: list) -> list[str]:
     """Sim with ``--adapt``: the split-conformal regions against the ones the node's adapt_regions tracks."""
-    from dynoslam_experiments.calibration_report import adaptive_table, goal_lines
-    from dynoslam_predictor.adaptive_regions import DEFAULT_RATE
+    from dynoslam_experiments.calibration_report import adaptive_table, goal_lines, step_coverage_table
+    from dynoslam_predictor.adaptive_regions import ADAPT_FROM_S, DEFAULT_RATE
 
     headline = results[-1]
     verdict = adaptive_verdict(headline)
+    regions = args.online_regions
+    steps = sorted({1, 2, 5, *range(10, regions.steps + 1, 5)} & set(range(1, regions.steps + 1)))
     return [
         '## Adaptive regions fed by the backend\'s estimates (the node\'s `adapt_regions`)',
         '',
@@ -477,11 +480,16 @@ def _adapted_episodes(args, results: list) -> list[str]:
         '(`forecast_calibration.episode_online`): the card\'s regions, restarted each episode, tracked at rate '
         f'{DEFAULT_RATE:g} per tick (`adaptive_regions.DEFAULT_RATE`: the simulated card has no validation streams '
         'to choose one on) by `adaptive_regions.OnlineRegions`, whose truths are the tracks\' newest *estimates* '
-        'when each forecast step comes due (what the node has); the coverage is of the true positions. '
-        f'{getattr(args, "online_forecasts", 0)} forecasts (every 2nd step, their own Monte-Carlo draws). The '
-        'split-conformal region → the adaptive one:',
+        f'when each forecast step comes due (what the node has), for the steps {ADAPT_FROM_S:g} s ahead and beyond '
+        '(`adapt_regions_from`, `adaptive_regions.ADAPT_FROM_S`: nearer ones keep the card\'s radii); the coverage '
+        f'is of the true positions. {getattr(args, "online_forecasts", 0)} forecasts (every 2nd step, their own '
+        'Monte-Carlo draws). The split-conformal region → the adaptive one:',
         '',
         *adaptive_table(results, {}),
+        '',
+        'Per forecast step, the card\'s radii → the tracked ones on the same forecasts:',
+        '',
+        *step_coverage_table(args.online.d2, args.online.radii, regions, steps),
         '',
         *goal_lines(headline, adaptive=True),
         '',
