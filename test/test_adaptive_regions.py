@@ -328,7 +328,7 @@ def test_online_regions_leave_the_steps_before_the_first_alone() -> None:
     from dynoslam_predictor.adaptive_regions import OnlineRegions
 
     dt_ns = round(DT * 1e9)
-    online = OnlineRegions(gaussian_regions(), rate=0.5, first_step=2)
+    online = OnlineRegions(gaussian_regions(), rate=0.5, adapt_from=0.8)
     for tick in range(6):
         online.observed(tick * dt_ns, {1: np.array([9.0, 0.0])})  # far off: every level misses
         online.forecasted(tick * dt_ns, [1], np.zeros((1, STEPS, 2)), np.broadcast_to(np.eye(2), (1, STEPS, 2, 2)))

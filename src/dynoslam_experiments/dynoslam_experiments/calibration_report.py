@@ -20,6 +20,7 @@ from dynoslam_predictor.calibration import (
     ForecastErrors,
     StepScores,
     calibrated_covariances,
+    level_columns,
     reliability,
     squared_mahalanobis,
     step_scores,
@@ -128,10 +129,8 @@ def evaluate(name: str, test: ForecastErrors, calibration: CovarianceCalibration
     on: the calibrated one plus their ``min_variance``); with the regions' ``adaptive_rate`` and the test
     forecasts' issue times, also of the regions tracked causally on the test stream (``adaptive_regions.replay``)."""
     after = test.covariances if calibration is None else calibrated_covariances(test, calibration)
-    adaptive = None
-    if regions is not None and regions.adaptive_rate is not None and test.issued is not None:
-        d2_all = published_d2(test, after, regions.min_variance)
-        adaptive = (d2_all, replay(regions, d2_all, test.issued, test.dt, regions.adaptive_rate))
+    # relative to the covariance as published: with the service's diagonal
+    published = None if regions is None else published_d2(test, after, regions.min_variance)
     horizons = []
     for label, step in steps.items():
         errors, covariances = test.errors[:, step - 1], test.covariances[:, step - 1]
@@ -139,28 +138,28 @@ def evaluate(name: str, test: ForecastErrors, calibration: CovarianceCalibration
         e, raw, new = errors[known], covariances[known], after[known, step - 1]
         d2_raw, d2_new = squared_mahalanobis(e, raw), squared_mahalanobis(e, new)
         region_coverage = region_reliability = None
-        if regions is not None:  # relative to the covariance as published: with the service's diagonal
-            d2 = squared_mahalanobis(e, new + regions.min_variance * np.eye(2))
+        if regions is not None:
+            d2 = published[known, step - 1]
             region_coverage = {k: float(np.mean(d2 <= regions.level_radius(step, k) ** 2)) for k in LEVELS}
             region_reliability = np.array([np.mean(d2 <= regions.radius(step, p) ** 2) for p in regions.coverages])
-        adaptive_coverage = None
-        if adaptive is not None:
-            shares = coverage_of(adaptive[0][:, step - 1], adaptive[1][:, step - 1])
-            columns = {k: int(np.argmin(np.abs(np.asarray(regions.coverages) - IDEAL[k]))) for k in LEVELS}
-            adaptive_coverage = {k: float(shares[columns[k]]) for k in LEVELS}
         horizons.append(HorizonResult(label, step, step_scores(e, raw), step_scores(e, new), radius_shape(d2_raw),
                                       radius_shape(d2_new), reliability(d2_raw), reliability(d2_new),
-                                      region_coverage, region_reliability, adaptive_coverage))
-    return CalibrationResult(name, len(test.errors), tuple(horizons))
+                                      region_coverage, region_reliability))
+    result = CalibrationResult(name, len(test.errors), tuple(horizons))
+    if regions is not None and regions.adaptive_rate is not None and test.issued is not None:
+        radii = replay(regions, published, test.issued, test.dt, regions.adaptive_rate)
+        result = with_online(result, published, radii, regions.coverages)
+    return result
 
 
 def with_online(result: CalibrationResult, d2: np.ndarray, radii: np.ndarray,
                 coverages: tuple[float, ...]) -> CalibrationResult:
-    """``result`` with the adaptive regions' coverage of other forecasts of the same held-out set: ``d2`` (M, T)
-    the truths' squared Mahalanobis distances, ``radii`` (M, T, C) the radii published with them."""
+    """``result`` with the adaptive regions' coverage of the same held-out set's forecasts (``evaluate``'s, or
+    others of the same episodes): ``d2`` (M, T) the truths' squared Mahalanobis distances, ``radii`` (M, T, C)
+    the radii published with them."""
     from dataclasses import replace
 
-    columns = {k: int(np.argmin(np.abs(np.asarray(coverages) - IDEAL[k]))) for k in LEVELS}
+    columns = level_columns(coverages)
     horizons = []
     for horizon in result.horizons:
         shares = coverage_of(d2[:, horizon.step - 1], radii[:, horizon.step - 1])
@@ -267,7 +266,7 @@ def step_coverage_table(d2: np.ndarray, radii: np.ndarray, regions: CoverageRegi
                         ) -> list[str]:
     """Markdown rows: per forecast step of ``steps``, the coverage of the card's ``regions`` → of the tracked
     ``radii`` (M, T, C) for the same forecasts' truths ``d2`` (M, T), at every sigma level."""
-    columns = {k: int(np.argmin(np.abs(np.asarray(regions.coverages) - IDEAL[k]))) for k in LEVELS}
+    columns = level_columns(regions.coverages)
     levels = ' | '.join(f'{k}{SIGMA} ({_percent(IDEAL[k])})' for k in LEVELS)
     lines = [f'| forecast step | {levels} |', '|---' * (1 + len(LEVELS)) + '|']
     for step in steps:

@@ -13,7 +13,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import logging
-import math
 import sys
 import tempfile
 from collections.abc import Sequence
@@ -94,9 +93,8 @@ def episode_online(seed: int, model: str, weights: Path | None, samples: int, ho
     predictor = load_predictor(model, weights)  # as the node publishes it: with the card's calibration, if any
     if predictor.regions is None:
         raise ValueError(f'{model} has no coverage regions to adapt')
-    first_step = max(math.ceil(ADAPT_FROM_S / predictor.regions.dt - 1e-9), 1)  # the node's default
     online = OnlineRegions(predictor.regions, rate if rate is not None else predictor.regions.adaptive_rate,
-                           first_step=first_step)
+                           adapt_from=ADAPT_FROM_S)  # the node's default
     recording = _recording(seed, sensors)
     stride = ExtractionConfig().stride
     length = history_length(predictor)
@@ -114,9 +112,8 @@ def episode_online(seed: int, model: str, weights: Path | None, samples: int, ho
         forecast = predictor.predict(History(tracks.positions, predictor.dt, tracks.robot[-2:]), horizon, samples,
                                      1000 * seed + step)
         published = forecast.covariances + min_variance
-        radii.append(np.broadcast_to([online.tracker.radii(h) for h in range(1, horizon + 1)],
-                                     (len(tracks.ids), horizon, len(online.regions.coverages))))
-        online.forecasted(step * dt_ns, tracks.ids, forecast.means, published)
+        shown = online.forecasted(step * dt_ns, tracks.ids, forecast.means, published)
+        radii.append(np.broadcast_to(shown, (len(tracks.ids), *shown.shape)))
         future = np.array([true_future(recording, step, pedestrian, horizon) for pedestrian in tracks.ids])
         errors = future - forecast.means
         known = np.isfinite(errors).all(axis=2)

@@ -28,36 +28,27 @@ def calibration_goal_checks(runs: Sequence[CalibrationRun], adaptive: bool = Fal
     """Per run, level and horizon of its headline set: the conformal region's coverage within the tolerance of
     the level's Gaussian ideal (not run where the run fitted no regions); then, for the runs that tracked them
     (``adaptive``: only those), the adaptive regions'."""
-    checks = [] if adaptive else _split_checks(runs)
-    tolerance = GOALS.coverage_tolerance
-    for run in runs:
-        for horizon in run.headline.horizons:
-            if horizon.adaptive_coverage is None:
-                continue
-            for level in SIGMA_LEVELS:
-                ideal = IDEAL_COVERAGE[level]
-                share = horizon.adaptive_coverage[level]
-                checks.append(GoalCheck(
-                    f'{_where(run)}: adaptive conformal region of {100 * ideal:.1f} % ({level}σ, tracked online), '
-                    f'{horizon.label}, coverage = {100 * ideal:.1f} ± {100 * tolerance:.0f} %',
-                    f'{100 * share:.1f} %', abs(share - ideal) <= tolerance))
-    return checks
+    return [*([] if adaptive else _coverage_checks(runs, adaptive=False)), *_coverage_checks(runs, adaptive=True)]
 
 
-def _split_checks(runs: Sequence[CalibrationRun]) -> list[GoalCheck]:
+def _coverage_checks(runs: Sequence[CalibrationRun], adaptive: bool) -> list[GoalCheck]:
+    """The split-conformal regions' checks ('not run' without regions), or the adaptive ones' (only where run)."""
     checks = []
     tolerance = GOALS.coverage_tolerance
     for run in runs:
         for horizon in run.headline.horizons:
+            shares = horizon.adaptive_coverage if adaptive else horizon.region_coverage
+            if adaptive and shares is None:
+                continue
             for level in SIGMA_LEVELS:
                 ideal = IDEAL_COVERAGE[level]
-                goal = (f'{_where(run)}: conformal region of {100 * ideal:.1f} % ({level}σ), {horizon.label}, '
-                        f'coverage = {100 * ideal:.1f} ± {100 * tolerance:.0f} %')
-                if horizon.region_coverage is None:
+                what = (f'adaptive conformal region of {100 * ideal:.1f} % ({level}σ, tracked online)' if adaptive
+                        else f'conformal region of {100 * ideal:.1f} % ({level}σ)')
+                goal = f'{_where(run)}: {what}, {horizon.label}, coverage = {100 * ideal:.1f} ± {100 * tolerance:.0f} %'
+                if shares is None:
                     checks.append(GoalCheck(goal, 'not run', None))
                     continue
-                share = horizon.region_coverage[level]
-                checks.append(GoalCheck(goal, f'{100 * share:.1f} %', abs(share - ideal) <= tolerance))
+                checks.append(GoalCheck(goal, f'{100 * shares[level]:.1f} %', abs(shares[level] - ideal) <= tolerance))
     return checks
 
 
@@ -104,7 +95,7 @@ def calibration_headline(runs: Sequence[CalibrationRun]) -> list[str]:
         last = next((h for h in run.headline.horizons if h.label == HEADLINE_HORIZON), run.headline.horizons[-1])
         if last.region_coverage is None:
             continue
-        met = all(check.met for check in _split_checks([run]))
+        met = all(check.met for check in _coverage_checks([run], adaptive=False))
         ellipses = ' / '.join(f'{100 * last.after.coverage[k]:.1f}' for k in SIGMA_LEVELS)
         regions = ' / '.join(f'{100 * last.region_coverage[k]:.1f}' for k in SIGMA_LEVELS)
         ideal = ' / '.join(f'{100 * IDEAL_COVERAGE[k]:.1f}' for k in SIGMA_LEVELS)
@@ -130,7 +121,7 @@ def calibration_discussion(runs: Sequence[CalibrationRun]) -> list[str]:
     """One discussion line: which runs' conformal regions meet every level (and which do not), from the goals."""
     met, missed, across_scenes, other_sensing = [], [], False, False
     for run in runs:
-        checks = [check for check in _split_checks([run]) if check.met is not None]
+        checks = [check for check in _coverage_checks([run], adaptive=False) if check.met is not None]
         if checks:
             ok = all(check.met for check in checks)
             (met if ok else missed).append(_where(run))

@@ -24,6 +24,7 @@ gave 39.2 / 86.5 / 98.9 %); the rate is then per tick, whatever the crowd's size
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -34,6 +35,7 @@ from dynoslam_predictor.calibration import (
     CoverageRegions,
     ForecastErrors,
     fit_regions,
+    level_columns,
     squared_mahalanobis,
 )
 
@@ -195,7 +197,7 @@ def choose_rate(errors: ForecastErrors, covariances: np.ndarray, calibrated: boo
     for name in names:
         rows = errors.streams == name
         prior = fit_regions(errors.select(~rows), covariances[~rows], calibrated, min_variance=min_variance)
-        columns = [int(np.argmin(np.abs(np.asarray(prior.coverages) - level))) for level in levels]
+        columns = list(level_columns(prior.coverages).values())
         for rate in rates:
             radii = replay(prior, d2[rows], errors.issued[rows], errors.dt, rate)
             steps = range(radii.shape[1])
@@ -214,7 +216,7 @@ class _Pending:
     time_ns: int
     ids: dict[int, int]  # pedestrian id -> row
     means: np.ndarray  # (N, T, 2) [m]
-    inverses: np.ndarray  # (N, T, 2, 2) [1/m^2] of the published covariances
+    covariances: np.ndarray  # (N, T, 2, 2) [m^2] as published; NaN where not positive definite (never scored)
     radii: np.ndarray  # (T, C) [1] as published with them
     matured: set[int] = field(default_factory=set)  # steps already folded in
 
@@ -222,7 +224,9 @@ class _Pending:
 class OnlineRegions:
     """``AdaptiveRegions`` fed from a live stream: the forecasts as published (``forecasted``) and the positions
     observed later (``observed``): a forecast's step h matures at the first observation within ``tolerance`` of
-    its issue time + h dt, one update per (tick, step) with the pedestrians of that tick observed then.
+    its issue time + h dt, one update per (tick, step) with the pedestrians of that tick observed then. Only
+    the steps ``adapt_from`` [s] ahead and beyond are tracked (the node's ``adapt_regions_from``: ADAPT_FROM_S);
+    nearer ones keep the card's radii.
 
     Bad input does not move the radii: non-finite positions and unknown ids are skipped, a repeated or older
     stamp matures nothing again, and a time jump back (a bag's loop) drops every pending forecast
@@ -230,9 +234,9 @@ class OnlineRegions:
     """
 
     def __init__(self, prior: CoverageRegions, rate: float | None = None, tolerance: float = 0.25,
-                 first_step: int = 1) -> None:
+                 adapt_from: float = 0.0) -> None:
         self.tracker = AdaptiveRegions(prior, DEFAULT_RATE if rate is None else rate)
-        self.first_step = max(int(first_step), 1)  # steps before it keep the card's radii
+        self.first_step = max(math.ceil(adapt_from / prior.dt - 1e-9), 1)  # steps before it keep the card's radii
         self.dt_ns = round(prior.dt * 1e9)
         self.tolerance_ns = round(tolerance * prior.dt * 1e9)
         self.pending: list[_Pending] = []
@@ -243,22 +247,20 @@ class OnlineRegions:
     def regions(self) -> CoverageRegions:
         return self.tracker.current()
 
-    def forecasted(self, time_ns: int, ids: list[int], means: np.ndarray, covariances: np.ndarray) -> None:
+    def forecasted(self, time_ns: int, ids: list[int], means: np.ndarray, covariances: np.ndarray) -> np.ndarray:
         """Keep the forecasts published at ``time_ns``: ``means`` (N, T, 2) [m], ``covariances`` (N, T, 2, 2) [m^2]
-        as published (the service's diagonal included) of the pedestrians ``ids``."""
+        as published (the service's diagonal included) of the pedestrians ``ids``. Returns the (T, C) radii they
+        are published with (the tracked steps' first T; none without forecasts)."""
         steps = min(means.shape[1], self.tracker.steps) if len(ids) else 0
+        radii = self.tracker.current().radii[:steps]
         if not steps:
-            return
-        covariances = covariances[:, :steps]
+            return radii
+        covariances = covariances[:, :steps].copy()
         det = covariances[..., 0, 0] * covariances[..., 1, 1] - covariances[..., 0, 1] * covariances[..., 1, 0]
-        inverse = np.empty_like(covariances)
-        inverse[..., 0, 0], inverse[..., 1, 1] = covariances[..., 1, 1], covariances[..., 0, 0]
-        inverse[..., 0, 1], inverse[..., 1, 0] = -covariances[..., 0, 1], -covariances[..., 1, 0]
-        with np.errstate(divide='ignore', invalid='ignore'):
-            inverse /= det[..., None, None]
-        radii = np.array([self.tracker.radii(step) for step in range(1, steps + 1)])
+        covariances[~(det > 0.0)] = np.nan
         self.pending.append(_Pending(time_ns, {int(p): row for row, p in enumerate(ids)}, means[:, :steps].copy(),
-                                     inverse, radii))
+                                     covariances, radii))
+        return radii
 
     def observed(self, time_ns: int, positions: dict[int, np.ndarray]) -> tuple[int, list[str]]:
         """Positions [m] of the pedestrians observed at ``time_ns``: fold in every forecast step that matures now.
@@ -286,7 +288,7 @@ class OnlineRegions:
                 continue
             rows = np.array([row for row, _ in pairs])
             errors = np.array([position for _, position in pairs]) - tick.means[rows, step - 1]
-            d2 = np.einsum('ni,nij,nj->n', errors, tick.inverses[rows, step - 1], errors)
+            d2 = squared_mahalanobis(errors, tick.covariances[rows, step - 1])
             folded = self.tracker.update(step, d2, tick.radii[step - 1])
             used += folded
             self.ticks += folded > 0

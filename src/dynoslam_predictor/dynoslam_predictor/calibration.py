@@ -245,6 +245,11 @@ def gaussian_radius2(coverage: float | np.ndarray) -> float | np.ndarray:
     return -2.0 * np.log1p(-np.asarray(coverage, dtype=float))
 
 
+def level_columns(coverages: tuple[float, ...]) -> dict[int, int]:
+    """Index in ``coverages`` of each level of LEVELS' ideal coverage (the nearest one), in LEVELS' order."""
+    return {k: int(np.argmin(np.abs(np.asarray(coverages) - IDEAL[k]))) for k in LEVELS}
+
+
 def conformal_quantile(d2: np.ndarray, coverage: float) -> float:
     """Split-conformal quantile of scores ``d2`` (n,): the ceil((n + 1) p)-th smallest, so that a new exchangeable
     forecast falls inside with probability >= p; ValueError when n is too small for p."""

@@ -159,10 +159,9 @@ class MotionPredictorNode(Node):
             )
         self.online = None
         if p['adapt_regions'] and regions is not None:
-            first_step = max(math.ceil(p['adapt_regions_from'] / regions.dt - 1e-9), 1)
-            self.online = OnlineRegions(regions, regions.adaptive_rate, first_step=first_step)
+            self.online = OnlineRegions(regions, regions.adaptive_rate, adapt_from=p['adapt_regions_from'])
             self.get_logger().info(f'coverage regions tracked on this run\'s matured forecasts at rate '
-                                   f'{self.online.tracker.rate:g} per tick, from step {first_step}')
+                                   f'{self.online.tracker.rate:g} per tick, from step {self.online.first_step}')
         self.regions_ticks, self.regions_ns = 0, 0  # what was last published, when [ns, monotonic]
         self.regions_publisher = self.create_publisher(CoverageRegions, 'predictions/coverage_regions', latched())
         self.regions_publisher.publish(regions_message(self.core.predictor, self.get_clock().now().to_msg(),
